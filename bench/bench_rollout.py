@@ -8,7 +8,8 @@ Measured side by side in one run, on the same scenarios and the same model:
   (b) the same sampler re-encoding the whole simulated past at every step (``cached=False``);
   (c) the 32 rollouts run one at a time (R = 1, cached), each scenario alone.
 
-Then the ratios (targets: a >= 5x faster than b, a >= 10x faster than c) and (a) at N_map in {64, 128, 256} x
+(a) and (c) are timed ``--repeats`` times (default 3), alternating, and their medians compared. Then the ratios
+(targets: a >= 5x faster than b, a >= 10x faster than c) and (a) at N_map in {64, 128, 256} x
 N_agent in {2, 5}. Writes ``reports/bench/rollout.json`` (every figure, the machine, the commit, the load).
 
 Re-encoding costs O(T^2) per rollout, which on a 2-core CPU takes many minutes for 80 steps; by default on a CPU
@@ -28,6 +29,7 @@ import dataclasses
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -62,6 +64,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: 1 on CPU - on a shared 2-core box torch's pool only adds "
                         "contention - and torch's default on GPU)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed runs of (a) and (c), interleaved; their medians are reported (a shared box is noisy)")
     p.add_argument("--no-grid", action="store_true", help="skip the N_map x N_agent grid")
     p.add_argument("--scenes", type=Path, default=None, help="a features file from --export-scenes")
     p.add_argument("--export-scenes", type=Path, default=None, help="write the generated scenes' features and exit")
@@ -186,16 +190,22 @@ def main(argv=None) -> int:
 
     timed(run(dataclasses.replace(base, num_steps=2)), device)  # warm-up (allocator, kernels)
     res: dict = {}
-    t_a = timed(run(base), device)
+    # (a) and (c) alternate, so that a change in the box's load hits both; the medians are compared
+    runs_a, runs_c = [], []
+    run_a, run_c = run(base), run_sequential(base)
+    for _ in range(max(1, args.repeats)):
+        runs_a.append(timed(run_a, device))
+        runs_c.append(timed(run_c, device))
+    t_a, t_c = statistics.median(runs_a), statistics.median(runs_c)
     res["a_cached_batched"] = 1000.0 * t_a / B
-    print(f"(a) cached, batched        : {res['a_cached_batched']:10.1f} ms/scenario", flush=True)
+    spread = lambda xs: f"  (runs: {', '.join(f'{1000 * x / B:.0f}' for x in xs)})" if len(xs) > 1 else ""
+    print(f"(a) cached, batched        : {res['a_cached_batched']:10.1f} ms/scenario{spread(runs_a)}", flush=True)
     if rows is not None and rows < B * R:
         t_a1 = timed(run(dataclasses.replace(base, rows_per_call=None)), device)
         res["a_cached_batched_one_call"] = 1000.0 * t_a1 / B
         print(f"    (same, one call of {B * R} rows: {res['a_cached_batched_one_call']:.1f} ms/scenario)", flush=True)
-    t_c = timed(run_sequential(base), device)
     res["c_sequential"] = 1000.0 * t_c / B
-    print(f"(c) rollouts one at a time : {res['c_sequential']:10.1f} ms/scenario", flush=True)
+    print(f"(c) rollouts one at a time : {res['c_sequential']:10.1f} ms/scenario{spread(runs_c)}", flush=True)
     if T_b < T:
         t_a_short = timed(run(dataclasses.replace(base, num_steps=T_b)), device)
     else:
@@ -231,6 +241,8 @@ def main(argv=None) -> int:
         "speedup_vs_sequential": sp_c,
         "targets": {"speedup_vs_reencode": 5.0, "speedup_vs_sequential": 10.0},
         "modes_ms_per_scenario": res,
+        "repeats": {"a_ms_per_scenario": [1000.0 * x / B for x in runs_a],
+                    "c_ms_per_scenario": [1000.0 * x / B for x in runs_c], "statistic": "median"},
         "grid": grid,
         "rollouts": R, "steps": T, "scenarios": B,
         "scenario_agents": [len(s.agent_type) for s in scenes], "scenario_sim_agents": sims,

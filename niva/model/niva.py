@@ -51,6 +51,7 @@ from niva.data.features import AGENT_FEATURE_DIM, NUM_MAP_TOKEN_TYPES, NivaBatch
 from niva.model.actions import world_to_actions, wrap_angle
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
+from niva.model.neighbours import MapCandidates, build_candidates, nearest_with_candidates
 
 # ================================================================================================ building blocks
 
@@ -66,10 +67,13 @@ class MLP(nn.Module):
         return self.drop(self.fc2(F.gelu(self.fc1(x))))
 
 
-def relative_geometry(q_pose: torch.Tensor, q_time: torch.Tensor, k_pose: torch.Tensor, k_time: torch.Tensor) -> torch.Tensor:
+def relative_geometry(q_pose: torch.Tensor, q_time: torch.Tensor, k_pose: torch.Tensor,
+                      k_time: torch.Tensor | None) -> torch.Tensor:
     """``[|d_ij|, angle(v_i, d_ij), dtheta_ij, dt_ij]`` [..., k, 4] for queries [..., 3] (x, y, heading) at
     ``q_time`` [...] and keys [..., k, 3] at ``k_time`` [..., k]. The angle is measured in the query's frame, so all
-    four are invariant to a global rotation + translation."""
+    four are invariant to a global rotation + translation. ``k_time`` None: the keys are at the query's time
+    (map and agent-to-agent keys), dt_ij = 0 is left out and the result is [..., k, 3] (``RelativeEncoding``
+    knows dt = 0 then)."""
     d = k_pose[..., :2] - q_pose[..., None, :2]
     c, s = torch.cos(q_pose[..., 2]), torch.sin(q_pose[..., 2])
     lx = c[..., None] * d[..., 0] + s[..., None] * d[..., 1]
@@ -77,6 +81,8 @@ def relative_geometry(q_pose: torch.Tensor, q_time: torch.Tensor, k_pose: torch.
     dist = torch.sqrt(lx * lx + ly * ly + 1e-12)
     angle = torch.atan2(ly, lx)
     dtheta = wrap_angle(k_pose[..., 2] - q_pose[..., None, 2])
+    if k_time is None:
+        return torch.stack([dist, angle, dtheta], dim=-1)
     dt = k_time - q_time[..., None]
     return torch.stack([dist, angle, dtheta, dt], dim=-1)
 
@@ -95,22 +101,41 @@ class RelativeEncoding(nn.Module):
         self.mlp = MLP(8 * cfg.fourier_features, cfg.d_model, cfg.d_model)
 
     def forward(self, geometry: torch.Tensor) -> torch.Tensor:
-        # (g_i * scale_i) * F_if for every input i and frequency f, as one matmul with the block-diagonal [4, 4n]
-        # frequency matrix (the same products, exactly: the other terms are exact zeros); the broadcast
-        # [..., 4, 1] * [4, n] product it replaces is ~3x slower on a CPU. Never under autocast: bf16 phases of
-        # tens of radians would be garbage.
-        freq_block = torch.block_diag(*self.freqs[:, None, :].unbind(0))
+        """``geometry`` [..., 4] from ``relative_geometry``, or [..., 3] when dt = 0 (keys at the query's time)."""
+        n_in = geometry.shape[-1]
+        # gamma as ONE cos of an affine map: phases (2 pi scale_i g_i) F_if for every input i and frequency f, once as
+        # they are and once shifted by -pi/2 (cos(x - pi/2) = sin x), from the block-diagonal [n_in, 2 n_in n]
+        # frequency matrix (the other terms are exact zeros). No broadcast product, no separate sin, no cat: each
+        # was a measurable share of a sampler step on a CPU. Never under autocast: bf16 phases of tens of radians
+        # would be garbage.
+        freq_block = torch.block_diag(*self.freqs[:n_in, None, :].unbind(0)) * (2 * math.pi * self.scale[:n_in, None])
+        m = freq_block.shape[1]
+        shift = torch.cat([freq_block.new_zeros(m), freq_block.new_full((m,), -0.5 * math.pi)])
         with torch.autocast(geometry.device.type, enabled=False):
-            x = 2 * math.pi * ((geometry * self.scale) @ freq_block.to(geometry.dtype))
-        return self.mlp(torch.cat([torch.cos(x), torch.sin(x)], dim=-1))
+            g = geometry.reshape(-1, n_in)
+            phases = torch.addmm(shift.to(g.dtype), g, torch.cat([freq_block, freq_block], dim=1).to(g.dtype))
+            feats = torch.cos(phases).reshape(*geometry.shape[:-1], 2 * m)  # [cos(x), sin(x)]
+        if n_in == 4:
+            return self.mlp(feats)
+        # dt = 0: its Fourier features are cos = 1 and sin = 0, so fc1 sees them as a constant - fold it into the
+        # bias and skip a quarter of the features (the same function; saves that share of fc1 and the cos/sin)
+        n = self.freqs.shape[1]
+        w = self.mlp.fc1.weight
+        bias = self.mlp.fc1.bias + w[:, 3 * n : 4 * n].sum(1)
+        w_kept = torch.cat([w[:, : 3 * n], w[:, 4 * n : 7 * n]], dim=1)
+        return self.mlp.drop(self.mlp.fc2(F.gelu(F.linear(feats, w_kept, bias))))
 
 
 class RelativeAttention(nn.Module):
     """Multi-head attention of one query per row over ``k`` gathered keys with a relative encoding added to keys
     and values: ``softmax(q (W_k (x_j + R_ij))^T) W_v (x_j + R_ij)``. Rows with no valid key output 0.
 
-    ``W_k, W_v`` have no bias, so ``W (x_j + R_ij) = W x_j + W R_ij``: callers project each key token ONCE
-    (``project``), gather the projections, and only the per-pair ``R_ij`` is projected per pair."""
+    No key is ever projected: with ``u_ij = x_j + R_ij`` and per head h, ``q_h . W_k,h u_ij = (W_k,h^T q_h) . u_ij``
+    and ``sum_j a_hj W_v,h u_ij = W_v,h (sum_j a_hj u_ij)``. So the query is mapped into key space once, the keys'
+    weighted sums are mapped out once, and a pair costs ~2hD multiply-adds instead of the 2D^2 of projecting
+    ``x_j + R_ij`` - the same values up to float round-off; measured on this project's CPU 1.9x faster at the CPU
+    profile's shapes (D 32, k 16) and 7x at the paper's map attention (D 128, k 128). Callers pass the (normalised)
+    key tokens as they are; ``kv`` holds ``[W_k; W_v]`` (a bias-free Linear, so checkpoints keep their layout)."""
 
     def __init__(self, d: int, n_heads: int, dropout: float):
         super().__init__()
@@ -120,29 +145,26 @@ class RelativeAttention(nn.Module):
         self.out = nn.Linear(d, d)
         self.drop = nn.Dropout(dropout)
 
-    def project(self, x: torch.Tensor) -> torch.Tensor:
-        """Key tokens [..., D] -> ``[W_k x, W_v x]`` [..., 2D]."""
-        return self.kv(x)
-
-    def forward(self, query: torch.Tensor, keys_proj: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """``query`` [..., D], ``keys_proj`` [..., k, 2D] (from ``project``), ``rel`` [..., k, D], ``mask`` [..., k]."""
-        *lead, k, d2 = keys_proj.shape
-        d, h = d2 // 2, self.h
-        q = self.q(query).reshape(*lead, 1, h, d // h)
-        if rel.shape[:-1] == keys_proj.shape[:-1]:  # keys_proj + W_kv rel as one GEMM (addmm: the same sums)
-            kv = torch.addmm(keys_proj.reshape(-1, d2), rel.reshape(-1, d), self.kv.weight.t())
-        else:
-            kv = keys_proj + self.kv(rel)
-        kk, vv = kv.reshape(*lead, k, 2, h, d // h).unbind(-3)
-        # Products and sums over the head width rather than einsum: einsum becomes a bmm over rows x heads tiny
-        # (1 x c) @ (c x k) matrices plus a transposing copy of the keys, ~1.5x slower on a CPU for k = 4..16.
-        scores = (q * kk).sum(-1).float() / math.sqrt(d // h)  # [..., k, h]
-        m = mask[..., :, None]
+    def forward(self, query: torch.Tensor, keys: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``query`` [..., D], ``keys`` [..., k, D] (key tokens), ``rel`` [..., k, D], ``mask`` [..., k]."""
+        *lead, k, d = keys.shape
+        h = self.h
+        c = d // h
+        q = self.q(query).reshape(-1, h, c)  # [P, h, c]
+        P = q.shape[0]
+        w_k, w_v = self.kv.weight.view(2, h, c, d).unbind(0)  # [h, c, D] each
+        # q_h -> W_k,h^T q_h / sqrt(c): one [h, P, c] @ [h, c, D] matmul
+        q_key = torch.bmm(q.transpose(0, 1), w_k.to(q.dtype)).transpose(0, 1) * (1.0 / math.sqrt(c))  # [P, h, D]
+        u = (keys + rel).reshape(P, k, d)
+        # bmm over rows of (k x D) @ (D x h): measured faster than broadcast products here for k >= 8
+        scores = torch.bmm(u, q_key.to(u.dtype).transpose(1, 2)).float()  # [P, k, h]
+        m = mask.reshape(P, k, 1)
         scores = scores.masked_fill(~m, torch.finfo(scores.dtype).min)
-        attn = torch.softmax(scores, dim=-2) * m
-        attn = self.drop(attn).to(vv.dtype)
-        out = (attn[..., None] * vv).sum(-3).reshape(*lead, d)
-        return self.out(out)
+        attn = torch.softmax(scores, dim=1) * m
+        attn = self.drop(attn).to(u.dtype)
+        mixed = torch.bmm(attn.transpose(1, 2), u)  # [P, h, D]: sum_j a_hj u_ij
+        out = torch.bmm(mixed.transpose(0, 1), w_v.to(mixed.dtype).transpose(1, 2))  # [h, P, c]: W_v,h (...)
+        return self.out(out.transpose(0, 1).reshape(*lead, d))
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -221,10 +243,10 @@ class TemporalBlock(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
 
     def forward(self, x, keys_fn):
-        """``x`` [..., D] queries; ``keys_fn(kv) -> (keys [..., W, 2D], rel, mask)`` gathers the projected key
-        tokens ``kv = W_kv LN(x)`` (full path: from all steps; cached path: the cache plus this step)."""
+        """``x`` [..., D] queries; ``keys_fn(xn) -> (keys [..., W, D], rel, mask)`` gathers the key tokens
+        ``xn = LN(x)`` (full path: from all steps; cached path: the cache plus this step)."""
         xn = self.ln1(x)
-        keys, rel, mask = keys_fn(self.attn.project(xn))
+        keys, rel, mask = keys_fn(xn)
         x = x + self.drop(self.attn(xn, keys, rel, mask))
         return x + self.mlp(self.ln2(x))
 
@@ -249,14 +271,14 @@ class AdaptiveNormBlock(nn.Module):
         nn.init.zeros_(self.modulation[1].bias)
 
     def project_map(self, map_table: torch.Tensor) -> torch.Tensor:
-        """Map/signal key table [B,R,D] -> its normalised, projected keys/values [B,R,2D] (constant over a rollout:
-        the cached sampler computes it once, ``Niva.init_cache``)."""
-        return self.map_attn.project(self.kv_map(map_table))
+        """Map/signal key table [B,R,D] -> its normalised key tokens [B,R,D] (constant over a rollout: the cached
+        sampler computes it once, ``Niva.init_cache``)."""
+        return self.kv_map(map_table)
 
     def forward(self, mu, cond, map_table, map_idx, map_rel, map_mask, agent_table, agent_idx, agent_rel, agent_mask,
                 map_proj=None, map_row=None):
         """``mu`` [B,N,S,D] (starts at mu_hat), ``cond`` [B,N,1,D]; key tables [B,R,D] with neighbour indices
-        [B,N,S,k] into them (keys are normalised and projected per table row, then gathered), rel [B,N,S,k,D].
+        [B,N,S,k] into them (keys are normalised per table row, then gathered), rel [B,N,S,k,D].
         ``map_proj``: ``project_map(map_table)`` when already computed (then ``map_table`` is not read), with
         ``map_row`` [B] its row for each query row (None: the same row)."""
         a1, b1, g1, a2, b2, g2, a3, b3, g3 = self.modulation(cond).chunk(9, dim=-1)
@@ -264,7 +286,7 @@ class AdaptiveNormBlock(nn.Module):
         map_keys = gather_rows(self.project_map(map_table) if map_proj is None else map_proj, map_idx, map_row)
         mu = mu + g1 * self.map_attn(q1, map_keys, map_rel, map_mask)
         q4 = modulate(self.ln_agent(mu), b2, a2)
-        agent_keys = gather_rows(self.agent_attn.project(self.kv_agent(agent_table)), agent_idx)
+        agent_keys = gather_rows(self.kv_agent(agent_table), agent_idx)
         mu = mu + g2 * self.agent_attn(q4, agent_keys, agent_rel, agent_mask)
         return mu + g3 * self.mlp(modulate(self.ln_mlp(mu), b3, a3))
 
@@ -300,11 +322,11 @@ class SceneContext:
 
 @dataclass
 class RolloutCache:
-    """Key/value cache of the temporal attention (the projected keys/values of the last W tokens per agent per
+    """Key/value cache of the temporal attention (the normalised key tokens of the last W steps per agent per
     layer, and their poses/times) plus everything ``step`` needs. Treat as opaque."""
 
     ctx: SceneContext
-    layer_keys: list[torch.Tensor]  # per temporal layer [B, N, W', 2D]: projected keys/values of the window
+    layer_keys: list[torch.Tensor]  # per temporal layer [B, N, W', D]: the window's normalised key tokens
     key_pose: torch.Tensor  # [B, N, W', 3]
     key_time: torch.Tensor  # [B, N, W']
     key_valid: torch.Tensor  # [B, N, W']
@@ -315,7 +337,8 @@ class RolloutCache:
     cond: torch.Tensor  # [B, N, D]
     n_map: int
     n_agent: int
-    map_tables: "MapKeyTables | None" = None  # ctx's map/signal key table, projected once (see Niva.map_key_tables)
+    map_tables: "MapKeyTables | None" = None  # ctx's map/signal key table, normalised once (see Niva.map_key_tables)
+    map_candidates: MapCandidates | None = None  # per-agent nearest-map-token lists (niva.model.neighbours)
 
 
 def _tensor_version(t: torch.Tensor) -> int | None:
@@ -330,7 +353,7 @@ def _tensor_version(t: torch.Tensor) -> int | None:
 @dataclass
 class MapKeyTables:
     """A ``SceneContext``'s map+signal key table in the form the adaptive-norm blocks read it: the poses [B,R,3] and,
-    per block, the normalised projected keys/values [B,R,2D]. Constant over a rollout, so ``init_cache`` computes it
+    per block, the normalised key tokens [B,R,D]. Constant over a rollout, so ``init_cache`` computes it
     once instead of every ``step``. ``sig_version``: ``ctx.sig_emb``'s in-place counter when it was computed - the
     sampler overwrites signal rows in place when the harness hands over new states, and a changed counter makes
     ``step`` recompute the tables (``Niva.current_map_tables``). With ``repeats`` > 1 (consecutive groups of that
@@ -487,7 +510,7 @@ class Niva(nn.Module):
         return table, torch.cat([ctx.map_pose[::every], sig_pose], dim=1)
 
     def map_key_tables(self, ctx: SceneContext, repeats: int = 1) -> MapKeyTables:
-        """``ctx``'s key table projected for every adaptive-norm block (what ``step`` would otherwise redo each
+        """``ctx``'s key table normalised for every adaptive-norm block (what ``step`` would otherwise redo each
         step for every rollout); ``repeats``: ctx rows come in consecutive groups of this many identical rows
         (then one table row per group)."""
         B = ctx.map_emb.shape[0]
@@ -506,17 +529,44 @@ class Niva(nn.Module):
             tables = self.map_key_tables(cache.ctx, 1 if tables is None else tables.repeats)
         return tables
 
-    def _map_keys(self, ctx: SceneContext, q_pose, q_time, q_step, n_map, tables: MapKeyTables | None = None):
+    def _map_far(self, ctx: SceneContext) -> torch.Tensor:
+        """[B,M]: 0 on real map tokens, +inf on padding (added to distances)."""
+        return torch.zeros(ctx.map_mask.shape, device=ctx.map_mask.device).masked_fill(~ctx.map_mask, float("inf"))
+
+    def _map_candidates(self, ctx: SceneContext, q_xy: torch.Tensor, n_map: int) -> MapCandidates:
+        """Candidate lists for the cached step's exact neighbour search, anchored at ``q_xy`` [B,N,2]."""
+        with torch.no_grad():
+            return build_candidates(ctx.map_pose[..., :2].float(), self._map_far(ctx), q_xy.float(), n_map)
+
+    def _map_neighbours_step(self, ctx: SceneContext, q_xy, step: int, k, cand: MapCandidates):
+        """``_map_neighbours`` for one step (queries [B,N,1,2]) from candidate lists: the same neighbours
+        (``niva.model.neighbours``), fewer distances. -> (idx [B,N,1,k], mask, next candidates)."""
+        Ts, L = ctx.sig_valid.shape[1], ctx.sig_valid.shape[2]
+        s = min(max(step, 0), Ts - 1)
+        with torch.no_grad():
+            sig_far = torch.zeros(ctx.sig_valid.shape[::2], device=q_xy.device).masked_fill(
+                ~ctx.sig_valid[:, s], float("inf"))
+            idx, mask, cand = nearest_with_candidates(
+                ctx.map_pose[..., :2].float(), self._map_far(ctx), ctx.sig_pose[..., :2].float(), sig_far,
+                q_xy[:, :, 0].float(), ctx.map_pose.shape[1] + s * L, k, cand)
+        return idx[:, :, None], mask[:, :, None], cand
+
+    def _map_keys(self, ctx: SceneContext, q_pose, q_time, q_step, n_map, tables: MapKeyTables | None = None,
+                  candidates: MapCandidates | None = None):
         """Map/signal key table [B,R,D] (None when ``tables`` are given: the blocks then read ``tables.proj``),
-        neighbour indices [B,N,S,k], relative encodings and mask for queries [B,N,S,3]."""
-        idx, mask = self._map_neighbours(ctx, q_pose[..., :2], q_step, n_map)
+        neighbour indices [B,N,S,k], relative encodings and mask for queries [B,N,S,3]; and the next candidate
+        lists when ``candidates`` (one step, the cached sampler) are given."""
+        if candidates is None:
+            idx, mask = self._map_neighbours(ctx, q_pose[..., :2], q_step, n_map)
+        else:
+            idx, mask, candidates = self._map_neighbours_step(ctx, q_pose[..., :2], int(q_step[0]), n_map, candidates)
         if tables is None:
             table, pose_table, row = *self._map_table(ctx), None
         else:
             table, pose_table, row = None, tables.pose, tables.row
         k_pose = gather_rows(pose_table, idx, row)
-        rel = self.rel_map(relative_geometry(q_pose, q_time, k_pose, q_time[..., None].expand_as(k_pose[..., 0])))
-        return table, idx, rel, mask
+        rel = self.rel_map(relative_geometry(q_pose, q_time, k_pose, None))
+        return (table, idx, rel, mask), candidates
 
     def _agent_keys(self, mu_hat, q_pose, q_valid, q_time, n_agent):
         """The ``n_agent`` nearest other valid agents at the same step: key table [B,N*S,D] (their mu_hat),
@@ -525,7 +575,7 @@ class Niva(nn.Module):
         k = min(n_agent, N - 1)
         if k <= 0:  # a lone agent: one masked dummy key (every parameter still takes part, as DDP wants)
             idx = torch.zeros(B, N, S, 1, dtype=torch.long, device=mu_hat.device)
-            rel = self.rel_agent(mu_hat.new_zeros(B, N, S, 1, 4))
+            rel = self.rel_agent(mu_hat.new_zeros(B, N, S, 1, 3))
             return mu_hat.reshape(B, N * S, D), idx, rel, torch.zeros_like(idx, dtype=torch.bool)
         with torch.no_grad():
             xy = q_pose[..., :2].float().transpose(1, 2)  # [B,S,N,2]
@@ -537,7 +587,7 @@ class Niva(nn.Module):
             idx, dist = idx.transpose(1, 2), dist.transpose(1, 2)  # [B,N,S,k]
             flat = idx * S + torch.arange(S, device=idx.device)[None, None, :, None]
         k_pose = gather_rows(q_pose.reshape(B, N * S, 3), flat)
-        rel = self.rel_agent(relative_geometry(q_pose, q_time, k_pose, q_time[..., None].expand_as(k_pose[..., 0])))
+        rel = self.rel_agent(relative_geometry(q_pose, q_time, k_pose, None))
         return mu_hat.reshape(B, N * S, D), flat, rel, torch.isfinite(dist)
 
     # ------------------------------------------------------------------------------------------ temporal stack
@@ -588,10 +638,11 @@ class Niva(nn.Module):
         return mu_hat, self._clamp_logvar(self.head_logvar_hat(hn))
 
     def _closed_loop(self, ctx, mu_hat, logvar_hat, pose3, valid, time, steps, cond, n_map, n_agent,
-                     tables: MapKeyTables | None = None):
-        """Adaptive-norm blocks for queries [B,N,S,...]: -> (mu, logvar). ``tables``: ``map_key_tables(ctx)``
-        when precomputed (the cached sampler)."""
-        map_keys = self._map_keys(ctx, pose3, time, steps, n_map, tables)
+                     tables: MapKeyTables | None = None, candidates: MapCandidates | None = None):
+        """Adaptive-norm blocks for queries [B,N,S,...]: -> (mu, logvar, next map candidates or None).
+        ``tables``: ``map_key_tables(ctx)`` when precomputed, ``candidates``: map-neighbour candidate lists (both:
+        the cached sampler)."""
+        map_keys, candidates = self._map_keys(ctx, pose3, time, steps, n_map, tables, candidates)
         agent_keys = self._agent_keys(mu_hat, pose3, valid, time, n_agent)
         c = cond[:, :, None, :]
         mu = mu_hat
@@ -603,7 +654,7 @@ class Niva(nn.Module):
                 mu = blk(*args, map_proj=None if tables is None else tables.proj[i],
                          map_row=None if tables is None else tables.row)
         logvar = self._clamp_logvar(logvar_hat + self.head_dlogvar(self.ln_out(mu)))
-        return mu, logvar
+        return mu, logvar, candidates
 
     # ------------------------------------------------------------------------------------------ full pass
     def predict(self, batch: NivaBatch, z: torch.Tensor, b: torch.Tensor, n_map: int | None = None,
@@ -624,8 +675,8 @@ class Niva(nn.Module):
         if open_loop_only:
             return Prediction(mu_hat, lv_hat.exp(), mu_hat, lv_hat.exp())
         steps = torch.arange(T, device=x.device)
-        mu, lv = self._closed_loop(ctx, mu_hat, lv_hat, pose3, valid, time.expand(B, N, T), steps,
-                                   self._cond(z_emb, b), n_map, n_agent)
+        mu, lv, _ = self._closed_loop(ctx, mu_hat, lv_hat, pose3, valid, time.expand(B, N, T), steps,
+                                      self._cond(z_emb, b), n_map, n_agent)
         return Prediction(mu, lv.exp(), mu_hat, lv_hat.exp())
 
     # ------------------------------------------------------------------------------------------ incremental
@@ -656,13 +707,13 @@ class Niva(nn.Module):
         cond = self._cond(z_emb, b)
         steps = torch.tensor([T - 1], device=x.device)
         tables = self.map_key_tables(ctx, repeats)
-        mu, lv = self._closed_loop(ctx, mu_hat, lv_hat, pose3[:, :, -1:], valid[:, :, -1:],
-                                   time[-1:].expand(B, N, 1), steps, cond, n_map, n_agent, tables)
+        mu, lv, _ = self._closed_loop(ctx, mu_hat, lv_hat, pose3[:, :, -1:], valid[:, :, -1:],
+                                      time[-1:].expand(B, N, 1), steps, cond, n_map, n_agent, tables)
         cache = RolloutCache(
             ctx=ctx, layer_keys=[r[:, :, -W:] for r in recorded], key_pose=pose3[:, :, -W:],
             key_time=time[-W:].expand(B, N, -1), key_valid=valid[:, :, -W:], last_pose=pose[:, :, -1],
             last_valid=valid[:, :, -1], t=T - 1, z_emb=z_emb, cond=cond, n_map=n_map, n_agent=n_agent,
-            map_tables=tables,
+            map_tables=tables, map_candidates=self._map_candidates(ctx, pose3[:, :, -1, :2], n_map),
         )
         return Prediction(mu[:, :, 0], lv[:, :, 0].exp(), mu_hat[:, :, 0], lv_hat[:, :, 0].exp()), cache
 
@@ -694,10 +745,10 @@ class Niva(nn.Module):
         mu_hat, lv_hat = self._prior_heads(x, self._current_action(seq_pose, seq_valid)[:, :, 1:])
         steps = torch.tensor([t], device=pose.device)
         tables = self.current_map_tables(cache)
-        mu, lv = self._closed_loop(cache.ctx, mu_hat, lv_hat, pose3, valid[:, :, None], time, steps,
-                                   cache.cond, cache.n_map, cache.n_agent, tables)
+        mu, lv, candidates = self._closed_loop(cache.ctx, mu_hat, lv_hat, pose3, valid[:, :, None], time, steps,
+                                               cache.cond, cache.n_map, cache.n_agent, tables, cache.map_candidates)
         cache = replace(cache, layer_keys=new_keys, key_pose=key_pose, key_time=key_time, key_valid=key_valid,
-                        last_pose=pose, last_valid=valid, t=t, map_tables=tables)
+                        last_pose=pose, last_valid=valid, t=t, map_tables=tables, map_candidates=candidates)
         return Prediction(mu[:, :, 0], lv[:, :, 0].exp(), mu_hat[:, :, 0], lv_hat[:, :, 0].exp()), cache
 
     # ------------------------------------------------------------------------------------------ recognition
@@ -722,7 +773,7 @@ class Niva(nn.Module):
         time = torch.arange(T, device=tokens.device, dtype=tokens.dtype) * self.cfg.dt
         q_time = time[ti]
         rel = self.rel_recognition(relative_geometry(q_pose, q_time, pose3, time.expand(B, N, T)))
-        x = self.recog_attn(self.recog_ln(q_tok) + self.recog_query, self.recog_attn.project(self.recog_ln(tokens)), rel,
+        x = self.recog_attn(self.recog_ln(q_tok) + self.recog_query, self.recog_ln(tokens), rel,
                            batch.valid)
         x = x + self.recog_mlp(x)
         mean, log_var = self.recog_out(x).chunk(2, dim=-1)

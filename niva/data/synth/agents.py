@@ -52,7 +52,7 @@ def sample_behaviour(rng: np.random.Generator, agent_type: int, style: float) ->
         speed = float(np.clip(_noisy(rng, 5.0, style, 0.15, 0.05), 3.0, 8.0))
         factor = speed
     else:
-        factor = float(np.clip(np.exp(0.15 * style + rng.normal(0.0, 0.02)), 0.7, 1.45))
+        factor = float(np.clip(np.exp(0.22 * style + rng.normal(0.0, 0.02)), 0.6, 1.6))
         speed = factor
     beh = Behaviour(
         style=float(style),

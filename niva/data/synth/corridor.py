@@ -51,7 +51,7 @@ def build_multilane(rng: np.random.Generator, small: bool = False) -> rn.RoadNet
     width = float(rng.uniform(3.3, 3.9))
     length = float(rng.uniform(90, 110) if small else rng.uniform(170, 230))
     curved = rng.random() < 0.6
-    speed = float(rng.choice([13.4, 15.6, 17.9, 20.1]))  # 30-45 mph
+    speed = float(rng.choice([15.6, 17.9]))  # 35 / 40 mph
     n_f = 2 if small else int(rng.choice([2, 2, 3]))
     n_b = 1 if small else int(rng.choice([0, 1, 2, 2]))
     ref = _reference(rng, length, curved)
@@ -96,7 +96,7 @@ def build_merge(rng: np.random.Generator, small: bool = False) -> rn.RoadNetwork
     net = rn.RoadNetwork(template="merge")
     width = float(rng.uniform(3.4, 3.9))
     length = float(rng.uniform(110, 130) if small else rng.uniform(180, 230))
-    speed = float(rng.choice([15.6, 17.9, 20.1]))
+    speed = float(rng.choice([15.6, 17.9]))  # 35 / 40 mph
     n_f = 1 if small else int(rng.choice([1, 2, 2, 3]))
     n_b = 0 if small else int(rng.choice([0, 1, 2]))
     ref = _reference(rng, length, rng.random() < 0.4)

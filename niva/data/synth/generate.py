@@ -12,7 +12,7 @@ from waymo_open_dataset.protos import scenario_pb2
 from niva.data.synth import assemble, corridor, junction, population
 from niva.data.synth.traffic import TrafficSim
 
-GENERATOR_VERSION = "1.2.0"
+GENERATOR_VERSION = "1.3.0"
 SPLITS = ("training", "validation", "testing")
 SPLIT_ALIASES = {"train": "training", "val": "validation", "test": "testing"}
 TEMPLATES = ("four_way", "t_junction", "multilane", "merge")

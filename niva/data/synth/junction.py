@@ -121,7 +121,7 @@ def build_junction(rng: np.random.Generator, kind: str, small: bool = False) -> 
     net = rn.RoadNetwork(template=kind)
     width = float(rng.uniform(3.3, 3.9))
     fillet = float(rng.uniform(6.0, 12.0))
-    speed = float(rng.choice([11.2, 13.4, 15.6]))  # 25 / 30 / 35 mph
+    speed = float(rng.choice([13.4, 15.6]))  # 30 / 35 mph
     base = float(rng.uniform(-0.2, 0.2))
     if kind == "four_way":
         angles = [base + k * np.pi / 2 + rng.uniform(-0.2, 0.2) for k in range(4)]
