@@ -140,3 +140,20 @@ def test_conditioning_on_an_observed_step_pulls_the_rollout_to_it(model, batch, 
     hit = (cond.pose[:, :, 0, k, :2] - target[:, None, 0, k, :2]).norm(dim=-1)
     assert float(hit.max()) < (1e-4 if exact else 0.05)  # the posterior mean reproduces the observed step
     torch.testing.assert_close(cond.pose[..., :k, :], free.pose[..., :k, :])  # nothing before it changes
+
+
+@pytest.mark.parametrize("cached", [True, False])
+def test_never_simulated_agents_are_dropped_without_changing_anything(model, batch, monkeypatch, cached):
+    """The sampler leaves agents that are not valid at the current step out of the network batch; they never
+    influence simulated agents (masked as keys), so the rollouts equal those of the network run on every agent."""
+    import niva.sim.sampler as sampler_module
+
+    sim = batch.agent_mask & batch.valid[:, :, 10]
+    assert sampler_module.simulated_first(sim) is not None  # the fixture has agents to drop
+    steps = STEPS if cached else 4
+    dropped = run(model, batch, cached=cached, num_steps=steps, noise="fresh")
+    monkeypatch.setattr(sampler_module, "simulated_first", lambda simulated: None)
+    every_agent = run(model, batch, cached=cached, num_steps=steps, noise="fresh")
+    torch.testing.assert_close(dropped.pose, every_agent.pose, atol=1e-4, rtol=0)
+    assert torch.equal(dropped.simulated, every_agent.simulated)
+    assert torch.equal(dropped.intention, every_agent.intention)

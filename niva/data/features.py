@@ -329,6 +329,16 @@ class NivaBatch:
             out[f.name] = v.repeat_interleave(r, dim=0) if isinstance(v, torch.Tensor) else [s for s in v for _ in range(r)]
         return NivaBatch(**out)
 
+    def select_agents(self, index: torch.Tensor) -> "NivaBatch":
+        """Agents ``index`` [B, N'] (long, into N) of each scene, in that order; map and signals unchanged."""
+        def take(x: torch.Tensor) -> torch.Tensor:
+            return torch.take_along_dim(x, index.reshape(*index.shape, *([1] * (x.dim() - 2))), dim=1)
+
+        return dataclasses.replace(
+            self, pose=take(self.pose), valid=take(self.valid), size=take(self.size), agent_type=take(self.agent_type),
+            agent_mask=take(self.agent_mask), is_sim=take(self.is_sim), track_index=take(self.track_index),
+        )
+
     def truncate(self, num_steps: int) -> "NivaBatch":
         """Only the first ``num_steps`` steps (e.g. the history for a rollout)."""
         return dataclasses.replace(

@@ -17,6 +17,11 @@ and signal encoders run once per scenario (not per rollout) and the temporal att
 step costs one new token per agent (``cached=True``). ``cached=False`` re-encodes the whole simulated past every
 step with the teacher-forced ``Niva.predict`` (the benchmark's baseline and the equality test's reference).
 
+Agents that are not simulated (not valid at the current step) never influence simulated ones - they are masked
+as keys at every step the closed loop reads - so ``start`` drops them from the network batch (keeping the batch
+rectangular with as few of them as it must) and ``step`` returns them at their last pose: on WOMD-like data many
+tracks are not valid at the current step, and the network then spends nothing on them.
+
 Randomness: every draw of scenario ``i`` comes from a ``torch.Generator`` seeded with ``seeds[i]`` and is made for
 that scenario's own agent count before padding, so a scenario's rollouts never depend on its batch-mates or on
 the cached/uncached mode. All tensors here are in the model frame (world minus ``NivaBatch.origin``).
@@ -187,10 +192,34 @@ class SamplerState:
     R: int
     conditioning: Conditioning | None
     history_len: int
+    agent_order: torch.Tensor | None = None  # [B*R, N'] the batch's agents in the network rows (None: all N)
+    full_pose: torch.Tensor | None = None  # [B*R, N, 4] every agent's pose at the current step (non-simulated stay)
+    full_draws: Draws | None = None  # the draws for all N agents (what a SampleResult reports)
+    full_simulated: torch.Tensor | None = None  # [B*R, N]
 
 
 def _repeat_rows(x: torch.Tensor, R: int) -> torch.Tensor:
     return x.repeat_interleave(R, dim=0)
+
+
+def simulated_first(simulated: torch.Tensor) -> torch.Tensor | None:
+    """[B, N'] agent indices: each scene's simulated agents (in order), then as many others as keep the batch
+    rectangular (N' = the largest simulated count); None when that is every agent (nothing to drop)."""
+    n = max(1, int(simulated.sum(1).max()))
+    if n >= simulated.shape[1]:
+        return None
+    return torch.argsort((~simulated).to(torch.int8), dim=1, stable=True)[:, :n]
+
+
+def _take(x: torch.Tensor, order: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x`` restricted to agents ``order`` [B, N'] along its agent dimension ``dim`` (batch first)."""
+    idx = order.reshape(order.shape[0], *([1] * (dim - 1)), order.shape[1], *([1] * (x.dim() - dim - 1)))
+    return torch.take_along_dim(x, idx, dim=dim)
+
+
+def _take_draws(draws: Draws, order: torch.Tensor) -> Draws:
+    return Draws(_take(draws.intention, order, 2), _take(draws.style, order, 2),
+                 _take(draws.noise, order, 2 if draws.noise.dim() == 4 else 3))
 
 
 def auto_rows_per_call(device: torch.device | str, num_agents: int, n_map: int, d_model: int) -> int | None:
@@ -244,6 +273,15 @@ class ClosedLoopSampler:
             counts = [int(c) for c in batch.agent_mask.sum(1).tolist()]
             draws = draw_factors(model, counts, N, list(seeds), opt, controls, dev)
         R = draws.intention.shape[1]
+        full_draws, full_sim = draws, batch.agent_mask & batch.valid[:, :, Th - 1]
+        full_pose = _repeat_rows(batch.pose[:, :, Th - 1], R)
+        order = simulated_first(full_sim)  # drop agents that are never simulated (see the module docstring)
+        if order is not None:
+            batch, draws = batch.select_agents(order), _take_draws(draws, order)
+            if conditioning is not None:
+                conditioning = Conditioning(_take(conditioning.pose.to(dev), order, 1),
+                                            _take(conditioning.mask.to(dev), order, 1))
+            B, N = batch.agent_mask.shape
         hist = batch.truncate(Th)
         # Signals: the logged state of each step where the batch has it, else the last known one, for all steps
         # 0 .. Th+Tp-1 (the runner may overwrite future rows as the harness hands them over, see `step`).
@@ -279,6 +317,8 @@ class ClosedLoopSampler:
             batch=rep, ctx=ctx, sig_state=_repeat_rows(sig_state, R), sig_ok=_repeat_rows(sig_ok, R), draws=draws,
             pred=pred, caches=caches, chunks=chunks, last_pose=rep.pose[:, :, Th - 1], simulated=simulated, k=0, B=B, R=R,
             conditioning=conditioning, history_len=Th,
+            agent_order=None if order is None else _repeat_rows(order, R), full_pose=full_pose, full_draws=full_draws,
+            full_simulated=_repeat_rows(full_sim, R),
         )
 
     def _reencode(self, rep: NivaBatch, ctx, z, b):
@@ -341,8 +381,11 @@ class ClosedLoopSampler:
                 for sl in state.chunks:
                     preds.append(self._reencode(_rows(batch, sl), _rows(state.ctx, sl), z[sl], b[sl]))
             next_pred = _cat_preds(preds)
-        state = dataclasses.replace(state, pred=next_pred, caches=caches, batch=batch, last_pose=pose, k=k + 1)
-        return pose.reshape(B, R, N, 4), state
+        full_pose = pose if state.agent_order is None else state.full_pose.scatter(
+            1, state.agent_order[..., None].expand(-1, -1, 4), pose)
+        state = dataclasses.replace(state, pred=next_pred, caches=caches, batch=batch, last_pose=pose, k=k + 1,
+                                    full_pose=full_pose)
+        return full_pose.reshape(B, R, -1, 4), state
 
     def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> None:
         """Overwrite signal rows t.. (held until the next update) with the harness's states [B, L] of step t."""
@@ -371,8 +414,8 @@ class ClosedLoopSampler:
             poses.append(pose)
         B, N = batch.agent_mask.shape
         return SampleResult(
-            pose=torch.stack(poses, dim=3), intention=state.draws.intention, style=state.draws.style,
-            simulated=state.simulated.reshape(B, state.R, N)[:, 0],
+            pose=torch.stack(poses, dim=3), intention=state.full_draws.intention, style=state.full_draws.style,
+            simulated=state.full_simulated.reshape(B, state.R, N)[:, 0],
         )
 
     @torch.no_grad()
