@@ -713,7 +713,10 @@ class Niva(nn.Module):
             ctx=ctx, layer_keys=[r[:, :, -W:] for r in recorded], key_pose=pose3[:, :, -W:],
             key_time=time[-W:].expand(B, N, -1), key_valid=valid[:, :, -W:], last_pose=pose[:, :, -1],
             last_valid=valid[:, :, -1], t=T - 1, z_emb=z_emb, cond=cond, n_map=n_map, n_agent=n_agent,
-            map_tables=tables, map_candidates=self._map_candidates(ctx, pose3[:, :, -1, :2], n_map),
+            map_tables=tables,
+            # CPU only: on a GPU the full search is one parallel kernel, and the candidates' bound check would
+            # force a host-device sync every step
+            map_candidates=self._map_candidates(ctx, pose3[:, :, -1, :2], n_map) if pose.device.type == "cpu" else None,
         )
         return Prediction(mu[:, :, 0], lv[:, :, 0].exp(), mu_hat[:, :, 0], lv_hat[:, :, 0].exp()), cache
 
