@@ -290,6 +290,13 @@ def scene_features(arr: ScenarioArrays, cfg) -> SceneFeatures:
 # ----------------------------------------------------------------------------------------------- batching
 
 
+def take_agents(x: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x`` (batch first) restricted to agents ``index`` [B, N'] along its agent dimension ``dim``."""
+    shape = [index.shape[0]] + [1] * (x.dim() - 1)
+    shape[dim] = index.shape[1]
+    return torch.take_along_dim(x, index.reshape(shape), dim=dim)
+
+
 @dataclass
 class NivaBatch:
     """A padded batch of scenes as torch tensors (see the module docstring for shapes)."""
@@ -332,7 +339,7 @@ class NivaBatch:
     def select_agents(self, index: torch.Tensor) -> "NivaBatch":
         """Agents ``index`` [B, N'] (long, into N) of each scene, in that order; map and signals unchanged."""
         def take(x: torch.Tensor) -> torch.Tensor:
-            return torch.take_along_dim(x, index.reshape(*index.shape, *([1] * (x.dim() - 2))), dim=1)
+            return take_agents(x, index, dim=1)
 
         return dataclasses.replace(
             self, pose=take(self.pose), valid=take(self.valid), size=take(self.size), agent_type=take(self.agent_type),

@@ -482,8 +482,7 @@ class Niva(nn.Module):
         idx_out, d_out = [], []
         chunk = max(1, int(2**24 // max(1, B * N * (M + L))))  # bound the distance matrix to ~16 M entries
         with torch.no_grad():
-            map_far = torch.zeros(ctx.map_mask.shape, device=q_xy.device).masked_fill(~ctx.map_mask, float("inf"))
-            map_far = map_far[:, None, None, :]  # [B,1,1,M]: +inf on padded map tokens, 0 elsewhere
+            map_far = self._map_far(ctx)[:, None, None, :]  # [B,1,1,M]: +inf on padded map tokens, 0 elsewhere
             for s0 in range(0, S, chunk):
                 qs = q_xy[:, :, s0 : s0 + chunk]  # [B,N,c,2]
                 dm = torch.cdist(qs.reshape(B, -1, 2).float(), ctx.map_pose[..., :2].float()).reshape(B, N, -1, M)

@@ -37,7 +37,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from niva.data.features import NivaBatch
+from niva.data.features import NivaBatch, take_agents
 from niva.model.actions import actions_to_world, world_to_actions
 
 NoiseMode = Literal["fixed", "fresh"]
@@ -211,15 +211,9 @@ def simulated_first(simulated: torch.Tensor) -> torch.Tensor | None:
     return torch.argsort((~simulated).to(torch.int8), dim=1, stable=True)[:, :n]
 
 
-def _take(x: torch.Tensor, order: torch.Tensor, dim: int) -> torch.Tensor:
-    """``x`` restricted to agents ``order`` [B, N'] along its agent dimension ``dim`` (batch first)."""
-    idx = order.reshape(order.shape[0], *([1] * (dim - 1)), order.shape[1], *([1] * (x.dim() - dim - 1)))
-    return torch.take_along_dim(x, idx, dim=dim)
-
-
 def _take_draws(draws: Draws, order: torch.Tensor) -> Draws:
-    return Draws(_take(draws.intention, order, 2), _take(draws.style, order, 2),
-                 _take(draws.noise, order, 2 if draws.noise.dim() == 4 else 3))
+    return Draws(take_agents(draws.intention, order, 2), take_agents(draws.style, order, 2),
+                 take_agents(draws.noise, order, 2 if draws.noise.dim() == 4 else 3))
 
 
 def auto_rows_per_call(device: torch.device | str, num_agents: int, n_map: int, d_model: int) -> int | None:
@@ -279,8 +273,8 @@ class ClosedLoopSampler:
         if order is not None:
             batch, draws = batch.select_agents(order), _take_draws(draws, order)
             if conditioning is not None:
-                conditioning = Conditioning(_take(conditioning.pose.to(dev), order, 1),
-                                            _take(conditioning.mask.to(dev), order, 1))
+                conditioning = Conditioning(take_agents(conditioning.pose.to(dev), order, 1),
+                                            take_agents(conditioning.mask.to(dev), order, 1))
             B, N = batch.agent_mask.shape
         hist = batch.truncate(Th)
         # Signals: the logged state of each step where the batch has it, else the last known one, for all steps
