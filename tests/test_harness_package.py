@@ -201,3 +201,13 @@ def test_submit_test_dry_run_on_synthetic_layout(tmp_path, monkeypatch):
     assert niva_main(args + ["--max-scenarios", "2"]) == 0  # resumes: nothing new to simulate
     assert niva_main([a if a != "constant-velocity" else "log-replay" for a in args]) == 2  # not closed-loop
     assert niva_main([a if a != "32" else "8" for a in args]) == 2  # a submission needs 32 rollouts
+
+
+def test_group_by_budget_closes_groups_at_the_budget_and_isolates_oversized_items():
+    from niva.grouping import group_by_budget
+
+    assert group_by_budget([4, 4, 4, 10, 1, 1], 8) == [[0, 1], [2], [3], [4, 5]]
+    assert group_by_budget([], 8) == []
+    from niva.wosac.submission import plan_shards
+
+    assert plan_shards([5, 5, 5], 30) == [[0, 1], [2]]  # each record costs its size + 10 bytes of framing

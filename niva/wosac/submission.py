@@ -27,6 +27,7 @@ import numpy as np
 
 from niva.sim.rollouts import NUM_FUTURE_STEPS, Rollouts
 from niva.atomic import atomic_write_bytes
+from niva.grouping import group_by_budget
 
 SUBMISSION_ROLLOUTS = 32  # JointScenes per scenario the server requires
 SUBMISSION_STEPS = NUM_FUTURE_STEPS
@@ -460,19 +461,7 @@ def shard_name(index: int, total: int, stem: str = SHARD_STEM) -> str:
 
 def plan_shards(sizes: Sequence[int], max_shard_bytes: int) -> list[list[int]]:
     """Consecutive groups of item indices whose summed sizes stay under ``max_shard_bytes`` (at least one item each)."""
-    shards: list[list[int]] = []
-    current: list[int] = []
-    total = 0
-    for i, size in enumerate(sizes):
-        cost = size + 10  # field tag + length varint
-        if current and total + cost > max_shard_bytes:
-            shards.append(current)
-            current, total = [], 0
-        current.append(i)
-        total += cost
-    if current:
-        shards.append(current)
-    return shards
+    return group_by_budget((size + 10 for size in sizes), max_shard_bytes)  # + field tag and length varint
 
 
 def _varint(value: int) -> bytes:

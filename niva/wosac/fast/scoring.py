@@ -12,6 +12,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from niva.grouping import group_by_budget
 from niva.wosac.aggregate import METRIC_FIELDS
 from niva.wosac.fast import estimators as est
 from niva.wosac.fast.batch import Batch, collate
@@ -188,18 +189,8 @@ def _batches(items: list[PreparedScenario], pair_budget: int) -> list[list[int]]
     for idx in by_r.values():
         # Similar sizes share a batch, so little is spent on padding objects (rows are returned in input order).
         idx = sorted(idx, key=lambda i: (items[i].n_eval, items[i].xyzh.shape[1]))
-        cur: list[int] = []
-        cost = 0
-        for i in idx:
-            it = items[i]
-            c = it.xyzh.shape[0] * it.n_eval * it.xyzh.shape[1] * 80
-            if cur and cost + c > pair_budget:
-                out.append(cur)
-                cur, cost = [], 0
-            cur.append(i)
-            cost += c
-        if cur:
-            out.append(cur)
+        costs = (items[i].xyzh.shape[0] * items[i].n_eval * items[i].xyzh.shape[1] * 80 for i in idx)
+        out.extend([idx[p] for p in group] for group in group_by_budget(costs, pair_budget))
     return out
 
 
