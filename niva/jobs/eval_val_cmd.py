@@ -91,8 +91,27 @@ def choose_policies(args: argparse.Namespace) -> list[str]:
         # (sampler engineer's hook; `ensure_default_checkpoint` resumes an interrupted training).
         from niva.sim.niva_policy import ensure_default_checkpoint
 
-        args.checkpoint = str(ensure_default_checkpoint(progress=not args.no_progress))
+        data_dir = args.womd if args.womd is not None else args.data_dir
+        args.checkpoint = str(ensure_default_checkpoint(progress=not args.no_progress, data_dir=data_dir))
     return names
+
+
+def write_diagnosis(data: str, out: Path, policy: str, max_scenarios: int | None) -> dict:
+    """``OUT/<policy>/diagnose.{json,md}``: where the rollouts differ from the log, per agent type
+    (``niva.wosac.diagnose``); the Markdown table is printed too."""
+    import json
+
+    from niva.atomic import atomic_write_text
+    from niva.sim.runner import rollouts_dir
+    from niva.wosac.diagnose import diagnose_markdown, diagnose_run
+    from niva.wosac.report import json_safe
+
+    doc = diagnose_run(data, rollouts_dir(out), max_scenarios)
+    atomic_write_text(out / "diagnose.json", json.dumps(json_safe(doc), indent=1))
+    text = diagnose_markdown(doc, f"{policy}: where the rollouts differ from the log, per agent type")
+    atomic_write_text(out / "diagnose.md", text)
+    print(text)
+    return doc
 
 
 def run(args: argparse.Namespace) -> int:
@@ -148,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         failures += bool(result.errors or summary.failed)
         print_doc(doc, out)
+        write_diagnosis(data, out, name, max_scenarios)
         by_id = {r["scenario_id"]: r for r in result.records}
         plots = plot_dataset(data, rollouts_dir(out), out / "plots", scenario_ids=list(by_id)[:N_PLOTS],
                              metrics_by_id=by_id, policy=name)

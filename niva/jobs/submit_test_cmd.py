@@ -74,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
             # As `make eval-val` does: the default CPU checkpoint, trained first on a fresh clone.
             from niva.sim.niva_policy import ensure_default_checkpoint
 
-            kwargs["checkpoint"] = str(ensure_default_checkpoint(progress=not args.quiet))
+            kwargs["checkpoint"] = str(ensure_default_checkpoint(
+                progress=not args.quiet, data_dir=DEFAULT_DATA_DIR if synthetic else args.womd))
         policy = get_policy(args.policy, **kwargs)
     except (KeyError, TypeError, ValueError, FileNotFoundError) as exc:
         print(f"niva submit-test: {exc}", file=sys.stderr)

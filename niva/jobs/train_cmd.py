@@ -41,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, help="PyTorch CPU threads (default 1; see README)")
     parser.add_argument("--workers", type=int, default=2, help="processes for data generation / preprocessing")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--export", metavar="PT", help="also write a weights-only copy with its provenance file "
+                        "(`make train` writes the shipped default, models/niva_cpu.pt)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,10 +69,21 @@ def run(args: argparse.Namespace) -> int:
                 _wait_for(root / "training" / "manifest.json", root / "validation" / "manifest.json")
             train_cache, val_cache = root / "training", root / "validation"
         out = Path(args.out or f"checkpoints/niva_{args.profile}")
+        from niva.model.provenance import data_fingerprint
+        from niva.wosac.report import git_commit
+
+        provenance = {"command": " ".join(["niva", *sys.argv[1:]]), "profile": args.profile, "config_file": args.config,
+                      "data": data_fingerprint(args.womd or args.data) if not args.train_cache else
+                      {"kind": "cache", "path": str(args.train_cache)},
+                      "git_commit": git_commit(), "seed": args.seed, "data_ratio": args.data_ratio}
         result = train(cfg, train_cache=train_cache, val_cache=val_cache, out_dir=out, data_ratio=args.data_ratio,
                        seed=args.seed, max_steps=args.max_steps, batch_size=args.batch_size, resume=args.resume,
                        progress=not args.no_progress, device=args.device,
-                       threads=args.threads)
+                       threads=args.threads, provenance=provenance)
+        if args.export:
+            from niva.model.provenance import export
+
+            print(f"exported: {export(result.checkpoint_path, args.export)} (+ provenance json)")
     except (FileNotFoundError, ValueError) as exc:
         print(f"niva train: error: {exc}", file=sys.stderr)
         return 1

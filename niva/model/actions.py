@@ -63,3 +63,66 @@ def world_to_actions(poses: torch.Tensor, valid: torch.Tensor | None = None) -> 
     action_valid = torch.cat([torch.zeros_like(valid[..., :1]), valid[..., 1:] & valid[..., :-1]], dim=-1)
     actions = torch.where(action_valid[..., None], actions, torch.zeros_like(actions))
     return actions, action_valid
+
+
+# ------------------------------------------------------------------------------------------ kinematic action space
+# [choice beyond the paper, ``NivaConfig.action_space = "kinematic"``] For vehicles and cyclists the emitted
+# observation's first component is the CHANGE of the longitudinal step, ``dv_t = dx_t - dx_{t-1}`` (an acceleration
+# times dt^2), instead of the step ``dx_t`` itself; the lateral step ``dy`` is not free but the no-slip chord of the
+# arc the heading change describes (``dy = dx tan(dh / 2)``), the step is never backwards beyond tracker jitter
+# (``MAX_REVERSE_STEP``), and ``|dh|`` is bounded by
+# a curvature limit times the distance travelled. So sampling noise integrates into a smooth speed profile (a
+# random walk of the speed, as a throttle does) instead of i.i.d. speed jitter, a standing car cannot turn on the
+# spot or slide sideways, and every rollout is physically drivable. Logged trajectories are inverted exactly into
+# this space by ``kinematic_observation`` (the dx of a logged step is what it is; only its *encoding* changes), as
+# Waymax's ``InvertibleBicycleModel`` inverts logs into its controls. Pedestrians (and other types) keep the paper's
+# displacements.
+
+KINEMATIC_TYPES = (1, 3)  # AgentType: vehicle, cyclist
+# Curvature bound (1/m) of a kinematic step and a small allowance (rad) for heading jitter of a standing agent.
+MAX_CURVATURE = {1: 0.25, 3: 0.5}
+STANDSTILL_DH = 0.004
+# How far (m) one step may go backwards: the size of a standing agent's tracker jitter (logged positions jitter by
+# ~1 cm a step). Why not 0: a standing car's logged steps are zero-mean jitter, and a step clamped at 0 turns that
+# jitter into a rectified random walk of the speed - the car creeps forwards metres over 8 s.
+MAX_REVERSE_STEP = 0.03
+
+
+def is_kinematic(agent_type: torch.Tensor) -> torch.Tensor:
+    """bool [...]: agents whose actions use the kinematic space (vehicles, cyclists)."""
+    out = torch.zeros(agent_type.shape, dtype=torch.bool, device=agent_type.device)
+    for t in KINEMATIC_TYPES:
+        out |= agent_type == t
+    return out
+
+
+def max_curvature(agent_type: torch.Tensor) -> torch.Tensor:
+    """float [...]: the curvature bound per agent (vehicles 0.25 / m, a 4 m turning radius; cyclists 0.5 / m)."""
+    out = torch.full(agent_type.shape, MAX_CURVATURE[1], dtype=torch.float32, device=agent_type.device)
+    return torch.where(agent_type == 3, torch.full_like(out, MAX_CURVATURE[3]), out)
+
+
+def kinematic_observation(actions: torch.Tensor, action_valid: torch.Tensor, kinematic: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Observation-space actions [B,N,T,4] (unnormalised) and validity: for ``kinematic`` agents [B,N] the first
+    component becomes ``dx_t - dx_{t-1}`` (valid where both steps are); others unchanged."""
+    prev_dx = torch.cat([torch.zeros_like(actions[..., :1, 0]), actions[..., :-1, 0]], dim=-1)
+    prev_valid = torch.cat([torch.zeros_like(action_valid[..., :1]), action_valid[..., :-1]], dim=-1)
+    kin = kinematic[..., None]
+    obs = actions.clone()
+    obs[..., 0] = torch.where(kin, actions[..., 0] - prev_dx, actions[..., 0])
+    valid = torch.where(kin, action_valid & prev_valid, action_valid)
+    return obs * valid[..., None], valid
+
+
+def kinematic_action(obs: torch.Tensor, prev_dx: torch.Tensor, kinematic: torch.Tensor,
+                     curvature: torch.Tensor) -> torch.Tensor:
+    """The physical action [..., 4] of an observation-space action ``obs`` [..., 4]: kinematic agents advance
+    ``dx = max(prev_dx + dv, -MAX_REVERSE_STEP)`` with ``|dh| <= curvature * |dx| + STANDSTILL_DH`` and the no-slip
+    ``dy``; others take ``obs`` as it is."""
+    dx = (prev_dx + obs[..., 0]).clamp(min=-MAX_REVERSE_STEP)
+    bound = curvature * dx.abs() + STANDSTILL_DH
+    dh = torch.maximum(torch.minimum(obs[..., 3], bound), -bound)
+    dy = dx * torch.tan(0.5 * dh)
+    kin = torch.stack([dx, dy, obs[..., 2], dh], dim=-1)
+    return torch.where(kinematic[..., None], kin, obs)

@@ -34,6 +34,9 @@ class NivaConfig:
 
     # ---------------------------------------------------------------- latent variables
     num_intentions: int = 6  # K: intentions z ~ Cat(pi), a learned codebook (paper).
+    # [choice beyond the paper] "global": the paper's one Cat(pi) for every agent; "conditional": p(z | O_<=Th, M)
+    # from the agent's current token and its nearest map/signal tokens, trained by KL(q(z) || p(z | ...)).
+    intention_prior: str = "global"
     style_dim: int = 16  # dimension of the style b ~ N(0, I) [choice, the spec suggests 16].
     adaln_intention: bool = True  # [choice] the adaLN modulation reads style AND intention (spec: "and intention").
 
@@ -59,11 +62,23 @@ class NivaConfig:
 
     # ---------------------------------------------------------------- emission p(o | s) = N(A s, eps^2 I)
     action_dim: int = 4  # o = (dx, dy, dz, dheading) in the agent's own frame [choice].
+    # [choice beyond the paper] "displacement" (the paper's per-step (dx, dy, dz, dheading) for every agent) or
+    # "kinematic": vehicles and cyclists emit the change of their longitudinal step instead of the step, with a
+    # no-slip lateral step, no reversing and a curvature bound (niva.model.actions; README "Levers").
+    action_space: str = "displacement"
+    kinematic_dv_scale: float = 0.02  # [choice] m: the kinematic dv = dx_t - dx_{t-1} is divided by this.
     action_scale: tuple[float, ...] = (1.0, 0.1, 0.05, 0.05)  # [choice] o is divided by this (units m, m, m, rad).
     emission_eps: float = 0.01  # [choice] eps in normalised action units.
     emission_bias: bool = True  # [choice] A has a bias.
     min_log_var: float = -12.0  # clamp of the latent log-variances (numerical floor).
     max_log_var: float = 6.0
+
+    # ---------------------------------------------------------------- sampling (run-time defaults of the checkpoint)
+    sample_noise: str = "fixed"  # spec section 7: one nu per agent and rollout (paper) or "fresh" every step [choice]
+    sample_temperature: float = 1.0  # [choice] nu is multiplied by this (1 = the model's own distribution)
+    # [choice beyond the paper] displacement space only: project each sampled step of a vehicle / cyclist onto the
+    # motion constraints of the kinematic space (no slip, bounded curvature, no reversing beyond jitter).
+    sample_constraints: bool = False
 
     # ---------------------------------------------------------------- training (variational EM)
     estep_use_prior: bool = False  # [choice] q(z) = softmax(loglik) as the spec; True adds log pi.
@@ -85,6 +100,14 @@ class NivaConfig:
     log_every: int = 20
     num_workers: int = 2  # DataLoader workers per process.
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.action_space not in ("displacement", "kinematic"):
+            raise ValueError(f"action_space must be 'displacement' (paper) or 'kinematic', got {self.action_space!r}")
+        if self.sample_noise not in ("fixed", "fresh"):
+            raise ValueError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
+        if self.intention_prior not in ("global", "conditional"):
+            raise ValueError(f"intention_prior must be 'global' (paper) or 'conditional', got {self.intention_prior!r}")
 
     # -------------------------------------------------------------------------------------------- helpers
     @property

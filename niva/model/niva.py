@@ -48,7 +48,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from niva.data.features import AGENT_FEATURE_DIM, NUM_MAP_TOKEN_TYPES, NivaBatch, agent_token_features
-from niva.model.actions import world_to_actions, wrap_angle
+from niva.model.actions import is_kinematic, kinematic_observation, world_to_actions, wrap_angle
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
 from niva.model.neighbours import MapCandidates, build_candidates, nearest_with_candidates
@@ -251,6 +251,33 @@ class TemporalBlock(nn.Module):
         return x + self.mlp(self.ln2(x))
 
 
+class IntentionPrior(nn.Module):
+    """``p(z | O_<=Th, M)`` [choice beyond the paper, ``intention_prior="conditional"``]: the agent's token at its
+    last observed step attends to its ``n_map`` nearest map/signal tokens, then an MLP gives K logits. Why: with
+    the paper's global ``pi`` an agent on a straight road draws "turn left" as often as one at a junction, and the
+    sampled intention then steers it off the road. The output layer starts at zero (a uniform prior)."""
+
+    def __init__(self, cfg: NivaConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.query = nn.Parameter(torch.zeros(d))
+        self.ln = nn.LayerNorm(d)
+        self.kv = nn.LayerNorm(d)
+        self.attn = RelativeAttention(d, cfg.n_heads, cfg.dropout)
+        self.ln_out = nn.LayerNorm(d)
+        self.mlp = MLP(d, int(cfg.mlp_ratio * d), cfg.num_intentions)
+
+    def zero_init(self) -> None:
+        nn.init.zeros_(self.mlp.fc2.weight)
+        nn.init.zeros_(self.mlp.fc2.bias)
+
+    def forward(self, token, table, idx, rel, mask):
+        """``token`` [B,N,D]; map key table [B,R,D] with indices [B,N,1,k], rel [B,N,1,k,D], mask -> logits [B,N,K]."""
+        keys = gather_rows(self.kv(table), idx)[:, :, 0]
+        x = token + self.attn(self.ln(token) + self.query, keys, rel[:, :, 0], mask[:, :, 0])
+        return self.mlp(self.ln_out(x))
+
+
 class AdaptiveNormBlock(nn.Module):
     """Closed-loop block (spec section 4), DiT adaLN-Zero: scale/shift/gate from style (+ intention), zero-initialised
     so the block starts as the identity. Map+signal cross-attention, agent-to-agent attention, feed-forward."""
@@ -383,6 +410,7 @@ class Niva(nn.Module):
         self.rel_recognition = RelativeEncoding(cfg)
         self.intention = nn.Embedding(cfg.num_intentions, d)  # the learned codebook of z
         self.intention_logits = nn.Parameter(torch.zeros(cfg.num_intentions))  # log pi (normalised in use)
+        self.intention_cond = IntentionPrior(cfg) if cfg.intention_prior == "conditional" else None
         self.temporal = nn.ModuleList([TemporalBlock(cfg) for _ in range(cfg.n_temporal_layers)])
         self.ln_prior = nn.LayerNorm(d)
         self.head_mu_hat = nn.Linear(d, d)
@@ -409,6 +437,8 @@ class Niva(nn.Module):
         nn.init.zeros_(self.head_dlogvar.weight)
         nn.init.zeros_(self.head_dlogvar.bias)
         nn.init.zeros_(self.action_skip.weight)
+        if self.intention_cond is not None:
+            self.intention_cond.zero_init()
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
@@ -439,9 +469,31 @@ class Niva(nn.Module):
     def denormalise_action(self, o: torch.Tensor) -> torch.Tensor:
         return o * self.action_scale
 
-    def log_jacobian(self) -> torch.Tensor:
-        """``log |d o / d action|``: add to a normalised log-density to get it in physical units (m, rad)."""
-        return -torch.log(self.action_scale).sum()
+    @property
+    def kinematic_space(self) -> bool:
+        return self.cfg.action_space == "kinematic"
+
+    def kinematic_mask(self, agent_type: torch.Tensor) -> torch.Tensor:
+        """bool [B,N]: agents whose emitted observation is kinematic (none in the paper's displacement space)."""
+        if not self.kinematic_space:
+            return torch.zeros(agent_type.shape, dtype=torch.bool, device=agent_type.device)
+        return is_kinematic(agent_type)
+
+    def observation_scale(self, agent_type: torch.Tensor) -> torch.Tensor:
+        """[B,N,4]: what an observation-space action is divided by (the kinematic dv has its own scale)."""
+        scale = self.action_scale.expand(*agent_type.shape, -1)
+        if not self.kinematic_space:
+            return scale
+        kin_scale = scale.clone()
+        kin_scale[..., 0] = self.cfg.kinematic_dv_scale
+        return torch.where(self.kinematic_mask(agent_type)[..., None], kin_scale, scale)
+
+    def log_jacobian(self, agent_type: torch.Tensor | None = None) -> torch.Tensor:
+        """``log |d o / d action|``: add to a normalised log-density to get it in physical units (m, rad); per
+        agent [B,N] when ``agent_type`` is given (the kinematic space's units differ by type)."""
+        if agent_type is None:
+            return -torch.log(self.action_scale).sum()
+        return -torch.log(self.observation_scale(agent_type)).sum(-1)
 
     def _clamp_logvar(self, lv: torch.Tensor) -> torch.Tensor:
         return lv.clamp(self.cfg.min_log_var, self.cfg.max_log_var)
@@ -808,17 +860,55 @@ class Niva(nn.Module):
         self.train(False)
         try:
             tokens, actions, action_valid = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
-            target, target_valid = self._targets(actions, action_valid)
+            target, target_valid = self._targets(actions, action_valid, batch.agent_type)
             ll = self._open_loop_loglik(batch, tokens, target, target_valid)
+            if self.cfg.estep_use_prior:
+                ll = ll + self.intention_log_prior(batch, tokens=tokens)
         finally:
             self.train(was)
-        if self.cfg.estep_use_prior:
-            ll = ll + self.intention_prior()
         return torch.softmax(ll, dim=-1)
 
-    def _targets(self, actions, action_valid):
-        """Normalised next-step actions: ``target[t] = o_{t+1}`` [B,N,T,4] and validity (the last step has none)."""
-        o = self.normalise_action(actions)
+    def _prior_index(self, batch: NivaBatch) -> torch.Tensor:
+        """[B,N]: the last valid step at or before the current index (else the first valid step): what the
+        conditional intention prior reads, never a step after "now" for an agent seen by then."""
+        B, N, T = batch.valid.shape
+        now = batch.current_index.clamp(max=T - 1)[:, None, None]
+        steps = torch.arange(T, device=batch.valid.device)[None, None].expand(B, N, T)
+        before = batch.valid & (steps <= now)
+        last_before = torch.where(before, steps, torch.full_like(steps, -1)).amax(-1)
+        first = torch.where(batch.valid, steps, torch.full_like(steps, T)).amin(-1).clamp(max=T - 1)
+        return torch.where(last_before >= 0, last_before, first)
+
+    def intention_log_prior(self, batch: NivaBatch, ctx: SceneContext | None = None,
+                            tokens: torch.Tensor | None = None) -> torch.Tensor:
+        """``log p(z)`` per agent [B,N,K]: the paper's global ``log pi`` broadcast, or the conditional prior
+        ``log p(z | O_<=Th, M)`` (``intention_prior="conditional"``)."""
+        B, N = batch.agent_mask.shape
+        if self.intention_cond is None:
+            return self.intention_prior().expand(B, N, -1)
+        ctx = self.encode_context(batch) if ctx is None else ctx
+        if tokens is None:
+            tokens, _, _ = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
+        D = tokens.shape[-1]
+        ti = self._prior_index(batch)
+        tok = tokens.gather(2, ti[..., None, None].expand(B, N, 1, D))[:, :, 0]
+        pose3 = batch.pose[..., [0, 1, 3]].gather(2, ti[..., None, None].expand(B, N, 1, 3))
+        time = (ti.to(tokens.dtype) * self.cfg.dt)[..., None]
+        step = batch.current_index[:1].clamp(max=ctx.sig_valid.shape[1] - 1)
+        (table, idx, rel, mask), _ = self._map_keys(ctx, pose3, time, step, self.cfg.n_map)
+        return torch.log_softmax(self.intention_cond(tok, table, idx, rel, mask).float(), dim=-1)
+
+    def observations(self, actions, action_valid, agent_type):
+        """Normalised observation-space actions [B,N,T,4] and validity: the displacement actions as they are, or
+        for kinematic agents the change of the longitudinal step (``niva.model.actions.kinematic_observation``)."""
+        if self.kinematic_space:
+            actions, action_valid = kinematic_observation(actions, action_valid, self.kinematic_mask(agent_type))
+        return actions / self.observation_scale(agent_type)[:, :, None], action_valid
+
+    def _targets(self, actions, action_valid, agent_type):
+        """Normalised next-step observations: ``target[t] = o_{t+1}`` [B,N,T,4] and validity (the last step has
+        none)."""
+        o, action_valid = self.observations(actions, action_valid, agent_type)
         target = torch.cat([o[:, :, 1:], torch.zeros_like(o[:, :, :1])], dim=2)
         tv = torch.cat([action_valid[:, :, 1:], torch.zeros_like(action_valid[:, :, :1])], dim=2)
         return target, tv
@@ -837,7 +927,8 @@ class Niva(nn.Module):
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
         ctx = self.encode_context(batch)
         tokens, actions, action_valid = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
-        target, tv = self._targets(actions, action_valid)
+        target, tv = self._targets(actions, action_valid, batch.agent_type)
+        log_prior = self.intention_log_prior(batch, ctx, tokens)  # [B,N,K]
         # E-step over z
         with torch.no_grad():
             was = self.training
@@ -847,7 +938,7 @@ class Niva(nn.Module):
             finally:
                 self.train(was)
             if self.cfg.estep_use_prior:
-                ll = ll + self.intention_prior()
+                ll = ll + log_prior.detach()
             q_z = torch.softmax(ll.float(), dim=-1)
             k_star = q_z.argmax(dim=-1)
         # q(b), reparameterised
@@ -860,7 +951,7 @@ class Niva(nn.Module):
         agents = (tv.any(-1) & batch.agent_mask).float()
         n_agents = agents.sum().clamp(min=1.0)
         nll_sum = -(lp * w).sum()
-        kl_z = (kl_categorical(q_z, self.intention_logits.float().expand_as(q_z)) * agents).sum()
+        kl_z = (kl_categorical(q_z, log_prior.float()) * agents).sum()
         kl_b = (kl_diag_gaussian_std_normal(m.float(), lv.float()) * agents).sum()
         loss = (nll_sum + kl_z + kl_b) / n_steps
         lp_open = None
@@ -868,16 +959,16 @@ class Niva(nn.Module):
             lp_open = self.emission.log_prob(target, pred.mu_hat, pred.var_hat)
             loss = loss - self.cfg.open_loop_nll_weight * (lp_open * w).sum() / n_steps
         with torch.no_grad():
-            jac = self.log_jacobian()
+            jac = self.log_jacobian(batch.agent_type)[:, :, None]  # [B,N,1]: to physical units
             steps = torch.arange(target.shape[2], device=w.device)
             fut = w * (steps[None, None] >= batch.current_index[:, None, None]).float()
             if lp_open is None:
                 lp_open = self.emission.log_prob(target, pred.mu_hat, pred.var_hat)
             logs = {
                 "loss": loss.detach(),
-                "nll": nll_sum / n_steps - jac,
-                "nll_open": -(lp_open * w).sum() / n_steps - jac,
-                "nll_future": -(lp * fut).sum() / fut.sum().clamp(min=1.0) - jac,
+                "nll": -((lp + jac) * w).sum() / n_steps,
+                "nll_open": -((lp_open + jac) * w).sum() / n_steps,
+                "nll_future": -((lp + jac) * fut).sum() / fut.sum().clamp(min=1.0),
                 "kl_z": kl_z / n_agents,
                 "kl_b": kl_b / n_agents,
                 "steps": w.sum(),
@@ -896,7 +987,7 @@ class Niva(nn.Module):
         out: dict[str, int] = {}
         for name, p in self.named_parameters():
             key = name.split(".")[0]
-            key = "intention" if key == "intention_logits" else key
+            key = "intention" if key in ("intention_logits", "intention_cond") else key
             key = "recognition" if key.startswith("recog") else key
             key = "closed_loop_heads" if key in ("ln_out", "head_dlogvar", "style_proj") else key
             key = "prior_heads" if key in ("ln_prior", "head_mu_hat", "head_logvar_hat", "action_skip") else key

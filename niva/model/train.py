@@ -262,12 +262,15 @@ def train(
     eval_initial: bool = True,
     tensorboard: bool = True,
     threads: int | None = None,
+    provenance: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Train NIVA; returns where the checkpoint is and what it cost. ``train_cache`` / ``val_cache``: cache dirs
     (``niva preprocess`` output) or sequences of ``ScenarioArrays``. ``resume=True`` continues from
     ``out_dir/last.pt`` when it exists (same config, data and seed required). ``threads``: PyTorch intra-op
     threads on CPU (default 1: on a shared machine more threads oversubscribe the cores and run many times
-    slower; pass 2+ on an idle one)."""
+    slower; pass 2+ on an idle one). ``provenance``: what made this run (command, data fingerprint, ...;
+    ``niva.model.provenance``), completed here with the config fingerprint, steps, wall time, machine and the final
+    validation NLL, and stored in the checkpoint and ``summary.json``."""
     seed = cfg.seed if seed is None else seed
     cfg = cfg.replace(seed=seed)
     if max_steps is not None:
@@ -363,11 +366,20 @@ def train(
         val_initial = run_eval(0)
         set_rng_state(rng)
 
-    def checkpoint(at_step: int) -> None:
+    from niva.model.provenance import config_fingerprint, machine
+
+    prov: dict[str, Any] = {**(provenance or {}), "config": cfg.to_dict(), "config_fingerprint": config_fingerprint(cfg),
+                            "machine": machine(), "device": str(dev), "world_size": world}
+
+    def checkpoint(at_step: int, wall_s: float | None = None) -> None:
         if is_main:
+            prov.update(steps=at_step, batch_size=cfg.batch_size, num_train_scenarios=len(indices),
+                        val_final=history[-1] if history else None)
+            if wall_s is not None:
+                prov["wall_s"] = wall_s
             save_checkpoint(ckpt_path, model, optimizer, scheduler, at_step,
                             {"history": history, "val_initial": val_initial, "data_ratio": data_ratio,
-                             "num_train_scenarios": len(indices)})
+                             "num_train_scenarios": len(indices), "provenance": prov})
 
     # ---------------------------------------------------------------- loop
     from tqdm import tqdm
@@ -437,7 +449,7 @@ def train(
     rng = rng_state()
     val_last = run_eval(step) if val_loader is not None else val_last
     set_rng_state(rng)
-    checkpoint(step)
+    checkpoint(step, wall)
     result = TrainResult(
         checkpoint_path=str(ckpt_path),
         num_parameters=model.num_parameters(),
@@ -452,6 +464,7 @@ def train(
     )
     if is_main:
         summary = {**asdict(result), "config": cfg.to_dict(), "device": str(dev), "world_size": world,
+                   "provenance": prov,
                    "batch_size": cfg.batch_size, "num_train_scenarios": len(indices), "data_ratio": data_ratio}
         atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=1))
     if writer is not None:

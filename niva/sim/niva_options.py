@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import argparse
 
-_OPTIONS = ("n_map", "n_agent", "device", "noise", "intention", "aggressiveness", "style_direction")
+_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "intention", "aggressiveness",
+            "style_direction")
 
 
 def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
@@ -14,7 +15,13 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--n-agent", type=int, default=None, help="agent neighbours per agent-step (default: the checkpoint's)")
     g.add_argument("--device", default=None, help="cpu | cuda | auto (default cpu)")
     g.add_argument("--noise", choices=("fixed", "fresh"), default=None,
-                   help="one noise vector per agent and rollout (fixed, the paper) or a fresh one every step")
+                   help="one noise vector per agent and rollout (fixed, the paper) or a fresh one every step "
+                        "(default: the checkpoint's sample_noise)")
+    g.add_argument("--noise-scale", type=float, default=None, metavar="T",
+                   help="sampling temperature: the noise is multiplied by T (default: the checkpoint's)")
+    g.add_argument("--constraints", choices=("true", "false"), default=None,
+                   help="displacement-space checkpoints: project vehicle/cyclist steps onto the kinematic motion "
+                        "constraints (default: the checkpoint's sample_constraints)")
     g.add_argument("--intention", default=None, metavar="K|ID=K,...",
                    help="fix the intention index for every agent (K) or per object id (ID=K,...)")
     g.add_argument("--aggressiveness", default=None, metavar="S|ID=S,...",

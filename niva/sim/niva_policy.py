@@ -25,14 +25,18 @@ from niva.sim.policy import Policy, StepObservation
 from niva.sim.sampler import ClosedLoopSampler, Controls, SamplerOptions, SamplerState, auto_rows_per_call
 
 def default_checkpoint() -> Path:
-    """Where `make train` (`niva train --profile cpu`) leaves its final checkpoint."""
+    """The default NIVA checkpoint: the shipped ``models/niva_cpu.pt`` (what `make train` reproduces) when the
+    checkout has it, else where `niva train --profile cpu` leaves its final checkpoint."""
+    from niva.model.provenance import SHIPPED_CHECKPOINT
     from niva.model.train import DEFAULT_CPU_CHECKPOINT
 
-    return Path(DEFAULT_CPU_CHECKPOINT)
+    return SHIPPED_CHECKPOINT if SHIPPED_CHECKPOINT.is_file() else Path(DEFAULT_CPU_CHECKPOINT)
 
 
-def ensure_default_checkpoint(progress: bool = True) -> Path:
-    """The default CPU checkpoint, trained first (the `make train` profile, minutes on 2 cores) when missing.
+def ensure_default_checkpoint(progress: bool = True, data_dir: str | os.PathLike | None = None) -> Path:
+    """The default CPU checkpoint: the shipped one, checked against the data it will be evaluated on (``data_dir``,
+    a synthetic set; :func:`niva.model.provenance.check_fits` refuses another generator version or a stale config
+    with how to retrain), or - in a checkout without it - trained first (`niva train --profile cpu`).
 
     Why: `make eval-val` on a fresh clone must produce NIVA rows without a manual training step, and reuse the
     checkpoint afterwards. Training runs as `niva train --profile cpu --resume` in a child process (its own progress
@@ -43,8 +47,14 @@ def ensure_default_checkpoint(progress: bool = True) -> Path:
     import subprocess
     import sys
 
+    from niva.model.provenance import SHIPPED_CHECKPOINT, check_fits
+
+    if SHIPPED_CHECKPOINT.is_file():
+        check_fits(SHIPPED_CHECKPOINT, data_dir, profile="cpu")
+        return SHIPPED_CHECKPOINT
     path = default_checkpoint()
     if path.is_file() and (path.parent / "summary.json").is_file():
+        check_fits(path, data_dir)
         return path
     what = "resuming the interrupted training" if path.is_file() else "training the default CPU profile first"
     print(f"niva policy: no finished checkpoint at {path}; {what} (`make train`)", flush=True)
@@ -56,6 +66,15 @@ def ensure_default_checkpoint(progress: bool = True) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"`{' '.join(cmd)}` finished but wrote no checkpoint at {path}")
     return path
+
+
+def _flag(value) -> bool:
+    """A boolean option given as a bool or as text ("true" / "false", "1" / "0": from the command line)."""
+    if isinstance(value, str):
+        if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(f"expected true or false, got {value!r}")
+        return value.lower() in ("true", "1", "yes")
+    return bool(value)
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -81,7 +100,8 @@ class NivaPolicy(Policy):
     """NIVA closed-loop sampling behind the harness's :class:`Policy` interface.
 
     ``checkpoint``: a training checkpoint (or pass a ``model`` instance, e.g. in tests). ``n_map`` / ``n_agent``:
-    run-time neighbourhood overrides (the ablation). ``noise``: ``fixed`` (paper) or ``fresh``. ``cached``: the
+    run-time neighbourhood overrides (the ablation). ``noise``: ``fixed`` (paper) or ``fresh``, and ``noise_scale``
+    (a temperature on ``nu``): default, the checkpoint's ``sample_noise`` / ``sample_temperature``. ``cached``: the
     key/value cache (``False`` re-encodes the past every step; same trajectories, slower). ``device``: cpu, cuda,
     or auto. ``intention`` / ``aggressiveness``: fix them for every agent (``"2"``) or per object id
     (``"101=2,205=0"``); aggressiveness is a scalar along the checkpoint's style direction (``niva.sim.control``;
@@ -92,8 +112,8 @@ class NivaPolicy(Policy):
     name = "niva"
 
     def __init__(self, checkpoint: str | os.PathLike | None = None, model=None, n_map: int | None = None,
-                 n_agent: int | None = None, device: str | None = "cpu", noise: str = "fixed", cached: bool = True,
-                 noise_scale: float = 1.0, intention: str | int | None = None, aggressiveness: str | float | None = None,
+                 n_agent: int | None = None, device: str | None = "cpu", noise: str | None = None, cached: bool = True,
+                 noise_scale: float | None = None, constraints: bool | None = None, intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
         if model is None:
@@ -102,8 +122,11 @@ class NivaPolicy(Policy):
             model, _ = load_model(checkpoint, self.device)
         self.model = model.to(self.device).eval()
         self.checkpoint = None if checkpoint is None else str(checkpoint)
-        self.options = SamplerOptions(noise=noise, cached=bool(cached), n_map=n_map, n_agent=n_agent,
-                                      noise_scale=float(noise_scale), rows_per_call=rows_per_call)
+        cfg = self.model.cfg  # the checkpoint's own sampling defaults unless overridden
+        self.options = SamplerOptions(noise=noise or cfg.sample_noise, cached=bool(cached), n_map=n_map,
+                                      n_agent=n_agent, rows_per_call=rows_per_call,
+                                      constraints=cfg.sample_constraints if constraints is None else _flag(constraints),
+                                      noise_scale=float(cfg.sample_temperature if noise_scale is None else noise_scale))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -178,6 +201,8 @@ class NivaPolicy(Policy):
         opt = self.options
         out = {**super().describe(), "checkpoint": self.checkpoint, "device": str(self.device), "noise": opt.noise,
                "cached": opt.cached, "rows_per_call": opt.rows_per_call, "noise_scale": opt.noise_scale,
+               "constraints": opt.constraints, "action_space": cfg.action_space,
+               "intention_prior": cfg.intention_prior,
                "n_map": opt.n_map or cfg.n_map, "n_agent": opt.n_agent or cfg.n_agent}
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}

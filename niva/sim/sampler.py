@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from niva.data.features import NivaBatch, take_agents
-from niva.model.actions import actions_to_world, world_to_actions
+from niva.model.actions import actions_to_world, is_kinematic, kinematic_action, max_curvature, world_to_actions
 
 NoiseMode = Literal["fixed", "fresh"]
 
@@ -55,6 +55,10 @@ class SamplerOptions:
     n_agent: int | None = None
     exact_observations: bool = False  # conditioned steps: emit the observed action instead of the posterior mean
     noise_scale: float = 1.0  # nu is multiplied by this (1 = the model's distribution; 0 = the mean trajectory)
+    # displacement space: project vehicles' / cyclists' sampled steps onto the kinematic motion constraints (no slip,
+    # bounded curvature, no reversing beyond jitter; niva.model.actions.kinematic_action). The kinematic action
+    # space always has them.
+    constraints: bool = False
     # Scene-rollout rows per network call (None = all B*R rows at once). On a GPU one call is fastest; on a CPU the
     # map attention of 32 rollouts x N agents x n_map neighbours spills the caches and smaller chunks are faster
     # (see `auto_rows_per_call`). Chunking never changes the result beyond float round-off.
@@ -124,16 +128,22 @@ class Draws:
 
 
 def draw_factors(model, agent_counts: list[int], n_pad: int, seeds: list[int] | np.ndarray, options: SamplerOptions,
-                 controls: Controls | None = None, device: torch.device | str = "cpu") -> Draws:
+                 controls: Controls | None = None, device: torch.device | str = "cpu",
+                 log_prior: torch.Tensor | None = None) -> Draws:
     """Draw ``z``, ``b`` and ``nu`` per scenario from its own seed (for its own agent count, then padded), and apply
-    the caller's :class:`Controls`."""
+    the caller's :class:`Controls`. ``log_prior`` [B,N,K]: a per-agent intention prior (the conditional prior);
+    None draws every agent from the global ``pi``."""
     cfg = model.cfg
     R, T, O, Sb = options.num_rollouts, options.num_steps, cfg.action_dim, cfg.style_dim
     log_pi = model.intention_prior().detach().float().cpu()
     zs, bs, nus = [], [], []
-    for n, seed in zip(agent_counts, seeds):
+    for i, (n, seed) in enumerate(zip(agent_counts, seeds)):
         g = torch.Generator().manual_seed(int(seed) & ((1 << 63) - 1))
-        z = torch.multinomial(log_pi.exp(), R * max(n, 1), replacement=True, generator=g).reshape(R, max(n, 1))[:, :n]
+        if log_prior is None:
+            z = torch.multinomial(log_pi.exp(), R * max(n, 1), replacement=True, generator=g).reshape(R, max(n, 1))[:, :n]
+        else:
+            probs = log_prior[i, :max(n, 1)].detach().float().cpu().exp()
+            z = torch.multinomial(probs, R, replacement=True, generator=g).T[:, :n]
         b = torch.randn(R, n, Sb, generator=g)
         nu = torch.randn(R, n, O, generator=g) if options.noise == "fixed" else torch.randn(R, T, n, O, generator=g)
         pad = n_pad - n
@@ -192,6 +202,8 @@ class SamplerState:
     R: int
     conditioning: Conditioning | None
     history_len: int
+    last_dx: torch.Tensor | None = None  # [B*R, N] the last longitudinal step (kinematic action space)
+    kinematic: torch.Tensor | None = None  # [B*R, N] agents moved by the kinematic action space
     agent_order: torch.Tensor | None = None  # [B*R, N'] the batch's agents in the network rows (None: all N)
     full_pose: torch.Tensor | None = None  # [B*R, N, 4] every agent's pose at the current step (non-simulated stay)
     full_draws: Draws | None = None  # the draws for all N agents (what a SampleResult reports)
@@ -249,6 +261,17 @@ class ClosedLoopSampler:
         self.model = model
         self.options = options
 
+    @torch.no_grad()
+    def draw(self, batch: NivaBatch, seeds, controls: Controls | None = None) -> Draws:
+        """Every random draw of a run on ``batch`` (:func:`draw_factors`), with the model's intention prior: the
+        global ``pi``, or ``p(z | history, map)`` per agent for a conditional-prior model."""
+        counts = [int(c) for c in batch.agent_mask.sum(1).tolist()]
+        log_prior = None
+        if getattr(self.model, "intention_cond", None) is not None:
+            log_prior = self.model.intention_log_prior(batch.truncate(self.model.cfg.num_history))
+        return draw_factors(self.model, counts, batch.agent_mask.shape[1], list(seeds), self.options, controls,
+                            batch.pose.device, log_prior)
+
     # ------------------------------------------------------------------------------------------ start
     @torch.no_grad()
     def start(self, batch: NivaBatch, seeds, controls: Controls | None = None,
@@ -264,8 +287,7 @@ class ClosedLoopSampler:
         B, N = batch.agent_mask.shape
         R, Tp = opt.num_rollouts, opt.num_steps
         if draws is None:
-            counts = [int(c) for c in batch.agent_mask.sum(1).tolist()]
-            draws = draw_factors(model, counts, N, list(seeds), opt, controls, dev)
+            draws = self.draw(batch, seeds, controls)
         R = draws.intention.shape[1]
         full_draws, full_sim = draws, batch.agent_mask & batch.valid[:, :, Th - 1]
         full_pose = _repeat_rows(batch.pose[:, :, Th - 1], R)
@@ -307,10 +329,17 @@ class ClosedLoopSampler:
         pred = _cat_preds(preds)
         if conditioning is not None:
             conditioning = Conditioning(_repeat_rows(conditioning.pose.to(dev), R), _repeat_rows(conditioning.mask.to(dev), R))
+        last_dx = kinematic = None
+        if model.kinematic_space:
+            last_action, _ = world_to_actions(rep.pose[:, :, Th - 2 : Th], rep.valid[:, :, Th - 2 : Th])
+            last_dx = last_action[:, :, 1, 0]  # 0 for an agent first seen at "now": it starts from standstill
+            kinematic = model.kinematic_mask(rep.agent_type)
+        elif opt.constraints:
+            kinematic = is_kinematic(rep.agent_type)
         return SamplerState(
             batch=rep, ctx=ctx, sig_state=_repeat_rows(sig_state, R), sig_ok=_repeat_rows(sig_ok, R), draws=draws,
             pred=pred, caches=caches, chunks=chunks, last_pose=rep.pose[:, :, Th - 1], simulated=simulated, k=0, B=B, R=R,
-            conditioning=conditioning, history_len=Th,
+            conditioning=conditioning, history_len=Th, last_dx=last_dx, kinematic=kinematic,
             agent_order=None if order is None else _repeat_rows(order, R), full_pose=full_pose, full_draws=full_draws,
             full_simulated=_repeat_rows(full_sim, R),
         )
@@ -337,18 +366,39 @@ class ClosedLoopSampler:
         BR, N, _ = state.last_pose.shape
         nu = state.draws.noise[:, :, k] if opt.noise == "fresh" else state.draws.noise
         nu = nu.reshape(BR, N, -1)
-        o = model.emission.sample(pred.mu, pred.var, nu)  # normalised action [BR, N, O]
+        o = model.emission.sample(pred.mu, pred.var, nu)  # normalised observation [BR, N, O]
+        kin = state.kinematic
+        if kin is None:
+            action = model.denormalise_action(o)
+        elif state.last_dx is None:  # displacement space, steps projected onto the motion constraints
+            action = kinematic_action(model.denormalise_action(o), torch.zeros_like(o[..., 0]), kin,
+                                      max_curvature(state.batch.agent_type))
+            kin = None  # (an observed step below is taken as the paper's displacement)
+        else:  # kinematic space: o holds dv for vehicles/cyclists; integrate it with the motion constraints
+            scale = model.observation_scale(state.batch.agent_type)
+            curvature = max_curvature(state.batch.agent_type)
+            action = kinematic_action(o * scale, state.last_dx, kin, curvature)
         if state.conditioning is not None and bool(state.conditioning.mask[:, :, k].any()):
             obs_pose = state.conditioning.pose[:, :, k]
             obs_action, _ = world_to_actions(torch.stack([state.last_pose, obs_pose], dim=2))
-            o_obs = model.normalise_action(obs_action[:, :, 1])
+            obs_action = obs_action[:, :, 1]
             if opt.exact_observations:
-                o_post = o_obs
+                action_obs = obs_action
             else:
+                if kin is None:
+                    o_obs = model.normalise_action(obs_action)
+                else:
+                    o_obs = obs_action.clone()
+                    o_obs[..., 0] = torch.where(kin, obs_action[..., 0] - state.last_dx, obs_action[..., 0])
+                    o_obs = o_obs / scale
                 m, _ = model.emission.posterior(pred.mu, pred.var, o_obs)  # p(s | o), closed form (Cholesky)
                 o_post = model.emission.mean(m).float()
-            o = torch.where(state.conditioning.mask[:, :, k, None], o_post, o)
-        action = model.denormalise_action(o)
+                if kin is None:
+                    action_obs = model.denormalise_action(o_post)
+                else:  # the posterior mean as it is (no motion constraint on an observed step)
+                    action_obs = o_post * scale
+                    action_obs[..., 0] = torch.where(kin, action_obs[..., 0] + state.last_dx, action_obs[..., 0])
+            action = torch.where(state.conditioning.mask[:, :, k, None], action_obs, action)
         pose = actions_to_world(state.last_pose, action)
         pose = torch.where(state.simulated[..., None], pose, state.last_pose)
         t = state.history_len + k  # absolute step just emitted
@@ -377,8 +427,9 @@ class ClosedLoopSampler:
             next_pred = _cat_preds(preds)
         full_pose = pose if state.agent_order is None else state.full_pose.scatter(
             1, state.agent_order[..., None].expand(-1, -1, 4), pose)
+        last_dx = None if state.last_dx is None else torch.where(state.simulated, action[..., 0], state.last_dx)
         state = dataclasses.replace(state, pred=next_pred, caches=caches, batch=batch, last_pose=pose, k=k + 1,
-                                    full_pose=full_pose)
+                                    full_pose=full_pose, last_dx=last_dx)
         return full_pose.reshape(B, R, -1, 4), state
 
     def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> None:
@@ -415,9 +466,7 @@ class ClosedLoopSampler:
     @torch.no_grad()
     def sample_sequential(self, batch: NivaBatch, seeds, controls: Controls | None = None) -> SampleResult:
         """The rollouts one at a time (R = 1 per run) with the batched run's draws: the benchmark's third mode."""
-        B, N = batch.agent_mask.shape
-        counts = [int(c) for c in batch.agent_mask.sum(1).tolist()]
-        draws = draw_factors(self.model, counts, N, list(seeds), self.options, controls, batch.pose.device)
+        draws = self.draw(batch, seeds, controls)
         one = ClosedLoopSampler(self.model, dataclasses.replace(self.options, num_rollouts=1))
         runs = [one.sample(batch, seeds, draws=draws.rollout(r)) for r in range(self.options.num_rollouts)]
         return SampleResult(

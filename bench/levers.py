@@ -1,0 +1,112 @@
+"""NIVA lever study: each variant (a checkpoint and sampler settings) rolled out and scored side by side.
+
+    python bench/levers.py --out reports/levers/sampling \
+        --variant "fixed=checkpoints/niva_cpu/last.pt:noise=fixed" \
+        --variant "fresh=checkpoints/niva_cpu/last.pt:noise=fresh" \
+        --variant "fresh-t0.7=checkpoints/niva_cpu/last.pt:noise=fresh,noise_scale=0.7"
+
+A variant is ``NAME=CHECKPOINT[:key=value,...]`` with ``NivaPolicy`` keyword arguments (``noise``,
+``noise_scale``, ``n_map``, ``n_agent``). Constant velocity and log replay are scored in the same run (``--no-baselines``
+leaves them out). Every row: the WOSAC 2024 buckets from the fast engine (held to the official one), the rates,
+and from ``niva.wosac.diagnose`` the stationary-agent drift and the share of looping rollouts. Resumable: rollouts
+and scores already in OUT are reused. Writes ``OUT/levers.json`` and ``OUT/levers.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from niva.atomic import atomic_write_text  # noqa: E402
+
+KEYS = ("realism_meta_metric", "kinematic_metrics", "interactive_metrics", "map_based_metrics", "min_ade",
+        "simulated_collision_rate", "simulated_offroad_rate", "simulated_traffic_light_violation_rate")
+SHORT = ("realism", "kinematic", "interactive", "map", "minADE", "collision", "offroad", "red light")
+
+
+def parse_variant(text: str) -> tuple[str, dict]:
+    name, _, rest = text.partition("=")
+    ckpt, _, opts = rest.partition(":")
+    kwargs: dict = {"checkpoint": ckpt}
+    for item in filter(None, opts.split(",")):
+        k, _, v = item.partition("=")
+        kwargs[k] = float(v) if k == "noise_scale" else (int(v) if k in ("n_map", "n_agent") else v)
+    if not name or not ckpt:
+        raise SystemExit(f"--variant {text!r}: expected NAME=CHECKPOINT[:key=value,...]")
+    return name, kwargs
+
+
+def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) -> dict:
+    from niva.jobs.evaluate_cmd import evaluate
+    from niva.sim.runner import rollouts_dir, run_rollouts
+    from niva.wosac.diagnose import diagnose_run
+
+    target = out / name
+    t0 = time.perf_counter()
+    run_rollouts(policy, data, target, num_rollouts=args.rollouts, max_scenarios=args.max_scenarios,
+                 batch_size=8, policy_kwargs=kwargs, progress=False)
+    roll_s = time.perf_counter() - t0
+    doc, _ = evaluate(rollouts_dir(target), data, target, name, engine="fast", max_scenarios=args.max_scenarios,
+                      bootstrap=200, progress=False)
+    diag = diagnose_run(data, rollouts_dir(target), args.max_scenarios)["by_type"]
+    row = {"variant": name, "policy": policy, **{k: v for k, v in kwargs.items()},
+           **{k: doc[k]["value"] for k in KEYS}, "realism_ci95": doc["realism_meta_metric"]["ci95"],
+           "n_scenarios": doc["n_scenarios"], "rollout_ms_per_scenario": doc["ms_per_scenario"]["rollout"],
+           "rollout_wall_s_this_run": roll_s,
+           "stationary_drift_m": {t: d["stationary_sim_final_displacement"] for t, d in diag.items()},
+           "stationary_agents": {t: d["stationary_agents"] for t, d in diag.items()},
+           "loop_fraction": diag["all"]["sim_loop_fraction"], "min_ade_by_type": {t: d["min_ade"] for t, d in diag.items()}}
+    print(f"{name:28s} realism {row['realism_meta_metric']:.4f}  minADE {row['min_ade']:.2f}  "
+          f"coll {row['simulated_collision_rate']:.3f}  offroad {row['simulated_offroad_rate']:.3f}  "
+          f"drift {row['stationary_drift_m']['all']}  loops {row['loop_fraction']:.3f}", flush=True)
+    return row
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| variant | " + " | ".join(SHORT) + " | stationary drift m | loops |",
+             "|---|" + "---|" * (len(SHORT) + 2)]
+    for r in rows:
+        drift = r["stationary_drift_m"].get("all")
+        cells = [f"{r[k]:.4f}" if k != "min_ade" else f"{r[k]:.2f}" for k in KEYS]
+        lines.append(f"| {r['variant']} | " + " | ".join(cells) +
+                     f" | {'-' if drift is None else f'{drift:.2f}'} | {r['loop_fraction']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variant", action="append", default=[], help="NAME=CHECKPOINT[:key=value,...]")
+    ap.add_argument("--data", default=str(ROOT / "data/synth/validation/*.tfrecord-*"))
+    ap.add_argument("--out", type=Path, default=ROOT / "reports/levers")
+    ap.add_argument("--rollouts", type=int, default=32)
+    ap.add_argument("--max-scenarios", type=int, default=None)
+    ap.add_argument("--no-baselines", action="store_true")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    jobs = [] if args.no_baselines else [("log-replay", "log-replay", {}), ("constant-velocity", "constant-velocity", {})]
+    jobs += [(name, "niva", kw) for name, kw in map(parse_variant, args.variant)]
+    rows = [run_one(name, policy, kw, args.data, args.out, args) for name, policy, kw in jobs]
+    base = {r["variant"]: r["realism_meta_metric"] for r in rows}
+    if "log-replay" in base and "constant-velocity" in base:
+        gap = base["log-replay"] - base["constant-velocity"]
+        for r in rows:
+            r["gap_closed"] = (r["realism_meta_metric"] - base["constant-velocity"]) / gap if gap else None
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out / "levers.json", json.dumps({"rows": rows, "data": args.data,
+                                                            "rollouts": args.rollouts,
+                                                            "max_scenarios": args.max_scenarios}, indent=1))
+    atomic_write_text(args.out / "levers.md", markdown(rows))
+    print(markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

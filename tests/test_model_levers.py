@@ -1,0 +1,173 @@
+"""The model options beyond the paper: the kinematic action space and the conditional intention prior, each
+honoured, exact where it must be, and the paper's way unchanged when they are off."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from niva.model.actions import (MAX_REVERSE_STEP, STANDSTILL_DH, actions_to_world, is_kinematic, kinematic_action,
+                                kinematic_observation, max_curvature, world_to_actions)
+from niva.model.config import NivaConfig
+from niva.sim.sampler import ClosedLoopSampler, SamplerOptions, draw_factors
+from sampler_fixtures import batch_for, scenarios, tiny_model, one_thread  # noqa: F401 (autouse fixture)
+
+
+def _arc(steps: int = 30, speed: float = 8.0, yaw_rate: float = 0.15, dt: float = 0.1) -> torch.Tensor:
+    """Poses [1, 1, T, 4] of a no-slip drive: accelerating along an arc."""
+    pose = torch.zeros(4)
+    out = [pose]
+    for k in range(steps - 1):
+        v = speed + 0.2 * k
+        dh = yaw_rate * dt
+        ds = v * dt
+        pose = actions_to_world(pose, torch.tensor([ds, ds * math.tan(dh / 2), 0.01, dh]))
+        out.append(pose)
+    return torch.stack(out)[None, None]
+
+
+def test_kinematic_observation_inverts_a_no_slip_log_exactly():
+    poses = _arc()
+    actions, valid = world_to_actions(poses)
+    kin = torch.ones(1, 1, dtype=torch.bool)
+    obs, obs_valid = kinematic_observation(actions, valid, kin)
+    assert not bool(obs_valid[0, 0, 1]) and bool(obs_valid[0, 0, 2:].all())  # dv needs two steps
+    torch.testing.assert_close(obs[0, 0, 2:, 0], actions[0, 0, 2:, 0] - actions[0, 0, 1:-1, 0])
+    # integrating the observations back with the motion model reproduces the logged poses
+    curvature = max_curvature(torch.ones(1, dtype=torch.long))
+    prev_dx, pose, rebuilt = actions[0, 0, 1, 0], poses[0, 0, 1], []
+    for t in range(2, poses.shape[2]):
+        a = kinematic_action(obs[0, 0, t], prev_dx, kin[0, 0], curvature[0])
+        pose = actions_to_world(pose, a)
+        prev_dx = a[0]
+        rebuilt.append(pose)
+    torch.testing.assert_close(torch.stack(rebuilt), poses[0, 0, 2:], atol=1e-4, rtol=0)
+
+
+def test_kinematic_action_is_physically_possible():
+    kin = torch.ones(5, dtype=torch.bool)
+    curvature = max_curvature(torch.tensor([1, 1, 1, 3, 3]))
+    obs = torch.tensor([[-0.5, 0.3, 0.0, 0.4],    # brake past standstill, slide sideways, spin
+                        [0.0, 0.2, 0.0, 0.3],     # standing still, spin
+                        [0.1, -0.2, 0.0, 0.5],    # slow, sharp turn
+                        [0.0, 0.0, 0.0, -0.2],
+                        [0.05, 0.0, 0.0, 0.02]])
+    prev_dx = torch.tensor([0.2, 0.0, 0.3, 0.0, 0.5])
+    a = kinematic_action(obs, prev_dx, kin, curvature)
+    assert bool((a[:, 0] >= -MAX_REVERSE_STEP - 1e-7).all())  # never backwards beyond jitter
+    assert float(a[0, 0]) == pytest.approx(-MAX_REVERSE_STEP)
+    assert bool((a[:, 3].abs() <= curvature * a[:, 0].abs() + STANDSTILL_DH + 1e-7).all())  # bounded curvature
+    torch.testing.assert_close(a[:, 1], a[:, 0] * torch.tan(a[:, 3] / 2))  # no slip
+    assert float(a[1, 3].abs()) <= STANDSTILL_DH + 1e-7  # a standing car does not turn on the spot
+    # other agent types take the observation as it is (pedestrians keep displacements)
+    ped = kinematic_action(obs, prev_dx, torch.zeros(5, dtype=torch.bool), curvature)
+    assert torch.equal(ped, obs)
+
+
+def test_config_rejects_unknown_options():
+    with pytest.raises(ValueError, match="action_space"):
+        NivaConfig(action_space="bicycle")
+    with pytest.raises(ValueError, match="intention_prior"):
+        NivaConfig(intention_prior="learned")
+    assert NivaConfig().action_space == "displacement" and NivaConfig().intention_prior == "global"  # the paper
+
+
+def test_kinematic_targets_are_used_for_vehicles_only():
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(1))
+    actions, valid = world_to_actions(batch.pose, batch.valid)
+    obs, obs_valid = model.observations(actions, valid, batch.agent_type)
+    paper = tiny_model()
+    plain, plain_valid = paper.observations(actions, valid, batch.agent_type)
+    kin = model.kinematic_mask(batch.agent_type)
+    assert bool(kin.any())
+    # the non-kinematic agents (and every component but the first) are the paper's normalised actions
+    torch.testing.assert_close(obs[~kin], plain[~kin])
+    torch.testing.assert_close(obs[kin][..., 1:], plain[kin][..., 1:] * obs_valid[kin][..., None])
+    expect = (actions[..., 0] - torch.nn.functional.pad(actions[..., :-1, 0], (1, 0))) / model.cfg.kinematic_dv_scale
+    torch.testing.assert_close(obs[kin][..., 0], (expect * obs_valid)[kin])
+
+
+@pytest.mark.parametrize("noise", ["fixed", "fresh"])
+def test_kinematic_sampler_cached_equals_reencoding_and_obeys_the_motion_model(noise):
+    model = tiny_model(action_space="kinematic", intention_prior="conditional")
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=3, num_steps=12, noise=noise)
+    cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    reenc = ClosedLoopSampler(model, dataclasses.replace(opts, cached=False)).sample(batch, [1, 2])
+    torch.testing.assert_close(cached.pose, reenc.pose, atol=1e-4, rtol=0)
+    # every simulated vehicle moves along its heading (no slip, no reversing beyond jitter)
+    B, R, N, T, _ = cached.pose.shape
+    start = batch.pose[:, None, :, 10].expand(B, R, N, 4)
+    seq = torch.cat([start[:, :, :, None], cached.pose], dim=3)
+    acts, _ = world_to_actions(seq)
+    kin = (model.kinematic_mask(batch.agent_type) & cached.simulated)[:, None].expand(B, R, N)
+    a = acts[..., 1:, :][kin]  # [agents, T, 4]
+    assert a.numel() > 0
+    assert bool((a[..., 0] >= -MAX_REVERSE_STEP - 1e-5).all())
+    torch.testing.assert_close(a[..., 1], a[..., 0] * torch.tan(a[..., 3] / 2), atol=1e-4, rtol=0)
+
+
+def test_conditional_prior_is_per_agent_and_trained():
+    model = tiny_model(intention_prior="conditional")
+    batch = batch_for(model, scenarios(2))
+    with torch.no_grad():
+        model.intention_cond.mlp.fc2.weight.normal_(0.0, 1.0)  # break the uniform start
+    log_p = model.intention_log_prior(batch)
+    B, N = batch.agent_mask.shape
+    assert log_p.shape == (B, N, model.cfg.num_intentions)
+    torch.testing.assert_close(log_p.exp().sum(-1), torch.ones(B, N))
+    assert not torch.allclose(log_p[0, 0], log_p[0, 1])  # it depends on the agent
+    # an agent seen by "now" gets a prior of its history only: scrambling the future changes nothing for it (an
+    # agent that enters later is read at its first step, its own "now"; padding rows are meaningless)
+    poisoned = dataclasses.replace(batch, pose=batch.pose.clone())
+    poisoned.pose[:, :, 11:] += 50.0
+    seen = batch.valid[:, :, :11].any(-1)
+    seen &= batch.agent_mask
+    torch.testing.assert_close(model.intention_log_prior(poisoned)[seen], log_p[seen])
+    # the loss trains it (KL(q(z) || p(z | ...)) has a gradient into the prior's parameters)
+    model.train()
+    loss, _ = model.loss(batch)
+    loss.backward()
+    assert model.intention_cond.mlp.fc2.weight.grad.abs().sum() > 0
+    assert model.intention_logits.grad is None or float(model.intention_logits.grad.abs().sum()) == 0.0
+
+
+def test_sampler_draws_intentions_from_the_conditional_prior():
+    model = tiny_model(intention_prior="conditional")
+    batch = batch_for(model, scenarios(2))
+    with torch.no_grad():  # a prior certain of intention 2 for every agent
+        model.intention_cond.mlp.fc2.bias.copy_(torch.tensor([-30.0, -30.0, 30.0]))
+    res = ClosedLoopSampler(model, SamplerOptions(num_rollouts=4, num_steps=2)).sample(batch, [1, 2])
+    assert bool((res.intention[batch.agent_mask[:, None].expand_as(res.intention)] == 2).all())
+    # the global prior keeps the paper's draws exactly
+    paper = tiny_model()
+    counts = [int(c) for c in batch.agent_mask.sum(1)]
+    opts = SamplerOptions(num_rollouts=4, num_steps=2)
+    a = draw_factors(paper, counts, batch.agent_mask.shape[1], [1, 2], opts)
+    b = ClosedLoopSampler(paper, opts).draw(batch, [1, 2])
+    assert torch.equal(a.intention, b.intention) and torch.equal(a.noise, b.noise)
+
+
+def _vehicle_steps(model, batch, res):
+    B, R, N, T, _ = res.pose.shape
+    start = batch.pose[:, None, :, 10].expand(B, R, N, 4)
+    acts, _ = world_to_actions(torch.cat([start[:, :, :, None], res.pose], dim=3))
+    kin = (is_kinematic(batch.agent_type) & res.simulated)[:, None].expand(B, R, N)
+    return acts[..., 1:, :][kin]
+
+
+def test_constraints_option_projects_displacement_steps():
+    model = tiny_model()
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=3, num_steps=10, noise="fresh")
+    free = _vehicle_steps(model, batch, ClosedLoopSampler(model, opts).sample(batch, [1, 2]))
+    held = _vehicle_steps(model, batch, ClosedLoopSampler(model, dataclasses.replace(opts, constraints=True))
+                          .sample(batch, [1, 2]))
+    slip = lambda a: (a[..., 1] - a[..., 0] * torch.tan(a[..., 3] / 2)).abs().max()  # noqa: E731
+    assert float(slip(free)) > 1e-3  # the paper's space slides sideways under noise ...
+    assert float(slip(held)) < 1e-4  # ... the projected one does not
+    assert bool((held[..., 0] >= -MAX_REVERSE_STEP - 1e-5).all())
