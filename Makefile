@@ -35,7 +35,7 @@ help:
 	@echo "  make data             generate the default synthetic WOMD-format data set into $(DATA)"
 	@echo "  make eval-val         roll out every policy on validation, score (official WOSAC 2024), tabulate"
 	@echo "  make submit-test      roll out POLICY on the test split and write a validated archive in submissions/"
-	@echo "  make train            train NIVA on the default synthetic data (CPU profile)"
+	@echo "  make train            train NIVA on the default synthetic data (CPU profile) -> models/niva_cpu.pt"
 	@echo "  make bench-rollout    sampler speed benchmark -> reports/bench/rollout.json"
 	@echo "  make bench-metrics    fast vs official metric engine benchmark -> reports/bench/metrics.json"
 	@echo "  make bench-synth      synthetic data plausibility (official features on the log) -> reports/bench/synth_plausibility.json"
@@ -71,8 +71,11 @@ eval-val: $(STAMP)
 submit-test: $(STAMP)
 	$(NIVA) submit-test --policy $(POLICY) $(JOB_ARGS)
 
+# Reproduces the shipped default checkpoint models/niva_cpu.pt (+ .provenance.json) from scratch; with WOMD= or
+# OUT= it trains into OUT (default checkpoints/niva_cpu/) and leaves the shipped file alone.
+EXPORT ?= $(if $(or $(WOMD),$(OUT)),,models/niva_cpu.pt)
 train: $(STAMP)
-	$(NIVA) train --profile cpu $(if $(WOMD),--womd $(WOMD)) $(if $(OUT),--out $(OUT))
+	$(NIVA) train --profile cpu $(if $(WOMD),--womd $(WOMD)) $(if $(OUT),--out $(OUT)) $(if $(EXPORT),--export $(EXPORT))
 
 bench-rollout: $(STAMP)
 	$(PY) bench/bench_rollout.py

@@ -171,3 +171,40 @@ def test_constraints_option_projects_displacement_steps():
     assert float(slip(free)) > 1e-3  # the paper's space slides sideways under noise ...
     assert float(slip(held)) < 1e-4  # ... the projected one does not
     assert bool((held[..., 0] >= -MAX_REVERSE_STEP - 1e-5).all())
+
+
+def test_recovery_actions_of_the_log_itself_are_its_actions():
+    from niva.model.actions import recovery_actions
+
+    poses = _arc()
+    valid = torch.ones(poses.shape[:-1], dtype=torch.bool)
+    a, av = world_to_actions(poses, valid)
+    r, rv = recovery_actions(poses, valid, poses, valid)
+    torch.testing.assert_close(r, a)
+    assert torch.equal(rv, av)
+    # from an offset state the recovery step points back at the logged pose
+    off = poses.clone()
+    off[..., 5, 1] += 0.5
+    r, _ = recovery_actions(off, valid, poses, valid)
+    torch.testing.assert_close(actions_to_world(off[0, 0, 5], r[0, 0, 6]), poses[0, 0, 6], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("space", ["kinematic", "displacement"])
+def test_guided_rollout_keeps_the_history_stays_nearer_the_log_and_trains(space):
+    from niva.model.finetune import finetune_loss, guided_rollout
+
+    model = tiny_model(action_space=space)
+    batch = batch_for(model, scenarios(2))
+    g = torch.Generator().manual_seed(0)
+    pose1, valid1 = guided_rollout(model, batch, candidates=1, generator=g)  # K = 1: the mean rollout
+    pose8, valid8 = guided_rollout(model, batch, candidates=16, generator=g)
+    assert torch.equal(pose8[:, :, :11], batch.pose[:, :, :11]) and torch.equal(valid8, valid1)
+    sim = batch.agent_mask & batch.valid[:, :, 10]
+    ok = batch.valid[:, :, 11:] & sim[..., None]
+    err = lambda p: (p[:, :, 11:, :2] - batch.pose[:, :, 11:, :2]).norm(dim=-1)[ok].mean()  # noqa: E731
+    assert float(err(pose8)) < float(err(pose1))  # choosing the closest candidate keeps the rollout near the log
+    model.train()
+    loss, logs = finetune_loss(model, batch, candidates=4, generator=g)
+    assert torch.isfinite(loss) and float(logs["steps"]) > 0
+    loss.backward()
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in model.blocks.parameters())

@@ -43,6 +43,24 @@ def integrate_actions(start_pose: torch.Tensor, actions: torch.Tensor) -> torch.
     return torch.stack(poses, dim=-2)
 
 
+def recovery_actions(poses: torch.Tensor, valid: torch.Tensor, target: torch.Tensor, target_valid: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Actions [..., T, 4] from each pose ``poses[t-1]`` to the TARGET pose ``target[t]`` (``world_to_actions``
+    between two sequences; ``action[..., 0, :]`` is zero), valid where both are: what takes a simulated state back
+    onto the log (closed-loop fine-tuning's targets)."""
+    prev, cur = poses[..., :-1, :], target[..., 1:, :]
+    h = prev[..., 3]
+    c, s = torch.cos(h), torch.sin(h)
+    ddx = cur[..., 0] - prev[..., 0]
+    ddy = cur[..., 1] - prev[..., 1]
+    step = torch.stack(
+        [c * ddx + s * ddy, -s * ddx + c * ddy, cur[..., 2] - prev[..., 2], wrap_angle(cur[..., 3] - h)], dim=-1
+    )
+    actions = torch.cat([torch.zeros_like(poses[..., :1, :]), step], dim=-2)
+    ok = torch.cat([torch.zeros_like(valid[..., :1]), valid[..., :-1] & target_valid[..., 1:]], dim=-1)
+    return torch.where(ok[..., None], actions, torch.zeros_like(actions)), ok
+
+
 def world_to_actions(poses: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Actions [..., T, 4] of a pose sequence [..., T, 4]; ``action[..., 0, :]`` is zero (no previous pose).
 
@@ -102,12 +120,17 @@ def max_curvature(agent_type: torch.Tensor) -> torch.Tensor:
     return torch.where(agent_type == 3, torch.full_like(out, MAX_CURVATURE[3]), out)
 
 
-def kinematic_observation(actions: torch.Tensor, action_valid: torch.Tensor, kinematic: torch.Tensor
+def kinematic_observation(actions: torch.Tensor, action_valid: torch.Tensor, kinematic: torch.Tensor,
+                          prev_actions: torch.Tensor | None = None, prev_valid: torch.Tensor | None = None,
                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """Observation-space actions [B,N,T,4] (unnormalised) and validity: for ``kinematic`` agents [B,N] the first
-    component becomes ``dx_t - dx_{t-1}`` (valid where both steps are); others unchanged."""
-    prev_dx = torch.cat([torch.zeros_like(actions[..., :1, 0]), actions[..., :-1, 0]], dim=-1)
-    prev_valid = torch.cat([torch.zeros_like(action_valid[..., :1]), action_valid[..., :-1]], dim=-1)
+    component becomes ``dx_t - dx_{t-1}`` (valid where both steps are); others unchanged. ``prev_actions`` /
+    ``prev_valid`` [B,N,T,4] / [B,N,T]: the action the agent took into step ``t-1``'s pose when it is not
+    ``actions[t-1]`` (recovery targets of closed-loop fine-tuning); default, the previous action itself."""
+    if prev_actions is None:
+        prev_actions, prev_valid = actions, action_valid
+    prev_dx = torch.cat([torch.zeros_like(prev_actions[..., :1, 0]), prev_actions[..., :-1, 0]], dim=-1)
+    prev_valid = torch.cat([torch.zeros_like(prev_valid[..., :1]), prev_valid[..., :-1]], dim=-1)
     kin = kinematic[..., None]
     obs = actions.clone()
     obs[..., 0] = torch.where(kin, actions[..., 0] - prev_dx, actions[..., 0])

@@ -90,6 +90,12 @@ class NivaConfig:
     max_steps: int = 0  # 0 = epochs * steps_per_epoch.
     epochs: int = 20
     weight_decay: float = 0.01  # on linear-layer weights only.
+    # [choice beyond the paper] closed-loop fine-tuning (niva.model.finetune): after the teacher-forced schedule,
+    # this many steps on guided rollouts (closest of `finetune_candidates` samples to the log at every step) with
+    # recovery targets, at a constant learning rate `finetune_lr`. 0 = the paper's teacher forcing only.
+    finetune_steps: int = 0
+    finetune_candidates: int = 8
+    finetune_lr: float = 2e-4
     betas: tuple[float, float] = (0.9, 0.999)
     grad_clip: float = 1.0  # [choice] global gradient-norm clip.
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU).

@@ -48,7 +48,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from niva.data.features import AGENT_FEATURE_DIM, NUM_MAP_TOKEN_TYPES, NivaBatch, agent_token_features
-from niva.model.actions import is_kinematic, kinematic_observation, world_to_actions, wrap_angle
+from niva.model.actions import is_kinematic, kinematic_observation, recovery_actions, world_to_actions, wrap_angle
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
 from niva.model.neighbours import MapCandidates, build_candidates, nearest_with_candidates
@@ -898,24 +898,27 @@ class Niva(nn.Module):
         (table, idx, rel, mask), _ = self._map_keys(ctx, pose3, time, step, self.cfg.n_map)
         return torch.log_softmax(self.intention_cond(tok, table, idx, rel, mask).float(), dim=-1)
 
-    def observations(self, actions, action_valid, agent_type):
+    def observations(self, actions, action_valid, agent_type, prev_actions=None, prev_valid=None):
         """Normalised observation-space actions [B,N,T,4] and validity: the displacement actions as they are, or
-        for kinematic agents the change of the longitudinal step (``niva.model.actions.kinematic_observation``)."""
+        for kinematic agents the change of the longitudinal step (``niva.model.actions.kinematic_observation``;
+        ``prev_actions``: the actions actually taken, when ``actions`` are recovery targets)."""
         if self.kinematic_space:
-            actions, action_valid = kinematic_observation(actions, action_valid, self.kinematic_mask(agent_type))
+            actions, action_valid = kinematic_observation(actions, action_valid, self.kinematic_mask(agent_type),
+                                                          prev_actions, prev_valid)
         return actions / self.observation_scale(agent_type)[:, :, None], action_valid
 
-    def _targets(self, actions, action_valid, agent_type):
+    def _targets(self, actions, action_valid, agent_type, prev_actions=None, prev_valid=None):
         """Normalised next-step observations: ``target[t] = o_{t+1}`` [B,N,T,4] and validity (the last step has
         none)."""
-        o, action_valid = self.observations(actions, action_valid, agent_type)
+        o, action_valid = self.observations(actions, action_valid, agent_type, prev_actions, prev_valid)
         target = torch.cat([o[:, :, 1:], torch.zeros_like(o[:, :, :1])], dim=2)
         tv = torch.cat([action_valid[:, :, 1:], torch.zeros_like(action_valid[:, :, :1])], dim=2)
         return target, tv
 
     # ------------------------------------------------------------------------------------------ training loss
     def loss(self, batch: NivaBatch, n_map: int | None = None, n_agent: int | None = None,
-             sample_style: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+             sample_style: bool = True, target_pose: torch.Tensor | None = None,
+             target_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Variational-EM objective (spec section 6) per valid agent-step: ``(NLL + KL_z + KL_b) / #steps``.
 
         E-step (no grad, dropout off): q(z) from the open-loop marginal likelihood, k* = argmax; q(b) by the
@@ -927,7 +930,11 @@ class Niva(nn.Module):
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
         ctx = self.encode_context(batch)
         tokens, actions, action_valid = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
-        target, tv = self._targets(actions, action_valid, batch.agent_type)
+        if target_pose is None:
+            target, tv = self._targets(actions, action_valid, batch.agent_type)
+        else:  # closed-loop fine-tuning: from each (simulated) state, the step back onto the logged next pose
+            rec, rec_valid = recovery_actions(batch.pose, batch.valid, target_pose, target_valid)
+            target, tv = self._targets(rec, rec_valid, batch.agent_type, actions, action_valid)
         log_prior = self.intention_log_prior(batch, ctx, tokens)  # [B,N,K]
         # E-step over z
         with torch.no_grad():

@@ -35,7 +35,7 @@ from niva.model.niva import Niva
 DEFAULT_CPU_CHECKPOINT = Path("checkpoints/niva_cpu/last.pt")
 # Fields a resumed run may change (e.g. train longer); anything else must match the checkpoint.
 RESUMABLE_CHANGES = frozenset({"max_steps", "epochs", "eval_every", "checkpoint_every", "log_every", "eval_scenarios",
-                               "num_workers"})
+                               "num_workers", "finetune_steps"})
 LOG_KEYS = ("loss", "nll", "nll_open", "nll_future", "kl_z", "kl_b")
 
 
@@ -70,7 +70,10 @@ def make_optimizer(model: torch.nn.Module, cfg: NivaConfig) -> torch.optim.AdamW
 
 
 def lr_factor(step: int, cfg: NivaConfig, total_steps: int) -> float:
-    """Multiplier of ``cfg.lr``: linear 0 -> 1 over ``warmup_steps``, then cosine down to ``min_lr / lr``."""
+    """Multiplier of ``cfg.lr``: linear 0 -> 1 over ``warmup_steps``, then cosine down to ``min_lr / lr`` at
+    ``total_steps``; the closed-loop fine-tuning steps after it run at ``finetune_lr``."""
+    if step >= total_steps and cfg.finetune_steps > 0:
+        return cfg.finetune_lr / cfg.lr
     if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
         return (step + 1) / cfg.warmup_steps
     span = max(1, total_steps - cfg.warmup_steps)
@@ -300,7 +303,8 @@ def train(
     per_rank = max(1, cfg.batch_size // world)
     sampler = DistributedSampler(features, num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True)
     steps_per_epoch = max(1, len(sampler) // per_rank)
-    total_steps = cfg.max_steps if cfg.max_steps > 0 else cfg.epochs * steps_per_epoch
+    pretrain_steps = cfg.max_steps if cfg.max_steps > 0 else cfg.epochs * steps_per_epoch
+    total_steps = pretrain_steps + cfg.finetune_steps  # closed-loop fine-tuning (if any) after the schedule
     val_loader = None
     if val_cache is not None and is_main:
         val_set = _open_dataset(val_cache)
@@ -312,7 +316,7 @@ def train(
     torch.manual_seed(seed)
     model = Niva(cfg).to(dev)
     optimizer = make_optimizer(model, cfg)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, total_steps))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, pretrain_steps))
     step = 0
     history: list[dict[str, Any]] = []
     val_initial: dict[str, float] = {}
@@ -407,7 +411,13 @@ def train(
                 batch = batch.to(dev)
                 mem.begin()
                 with _autocast(dev, cfg.amp):
-                    loss, logs = training_loss(train_model, batch)
+                    if step >= pretrain_steps:  # closed-loop fine-tuning (niva.model.finetune)
+                        from niva.model.finetune import finetune_loss
+
+                        loss, logs = finetune_loss(model, batch, cfg.finetune_candidates, train_model=train_model,
+                                                   constraints=True)
+                    else:
+                        loss, logs = training_loss(train_model, batch)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
