@@ -6,7 +6,8 @@
         --variant "fresh-t0.7=checkpoints/niva_cpu/last.pt:noise=fresh,noise_scale=0.7"
 
 A variant is ``NAME=CHECKPOINT[:key=value,...]`` with ``NivaPolicy`` keyword arguments (``noise``,
-``noise_scale``, ``n_map``, ``n_agent``). Constant velocity and log replay are scored in the same run (``--no-baselines``
+``noise_scale``, ``constraints``, ``n_map``, ``n_agent``) and ``policy=niva-oracle-latents`` for the oracle that
+takes every agent's latents from its logged future. Constant velocity and log replay are scored in the same run (``--no-baselines``
 leaves them out). Every row: the WOSAC 2024 buckets from the fast engine (held to the official one), the rates,
 and from ``niva.wosac.diagnose`` the stationary-agent drift and the share of looping rollouts. Resumable: rollouts
 and scores already in OUT are reused. Writes ``OUT/levers.json`` and ``OUT/levers.md``.
@@ -92,7 +93,9 @@ def main() -> int:
 
     torch.set_num_threads(1)
     jobs = [] if args.no_baselines else [("log-replay", "log-replay", {}), ("constant-velocity", "constant-velocity", {})]
-    jobs += [(name, "niva", kw) for name, kw in map(parse_variant, args.variant)]
+    for name, kw in map(parse_variant, args.variant):
+        policy = kw.pop("policy", "niva")  # e.g. policy=niva-oracle-latents (a diagnostic oracle)
+        jobs.append((name, policy, kw))
     rows = [run_one(name, policy, kw, args.data, args.out, args) for name, policy, kw in jobs]
     base = {r["variant"]: r["realism_meta_metric"] for r in rows}
     if "log-replay" in base and "constant-velocity" in base:

@@ -189,8 +189,8 @@ def test_recovery_actions_of_the_log_itself_are_its_actions():
     torch.testing.assert_close(actions_to_world(off[0, 0, 5], r[0, 0, 6]), poses[0, 0, 6], atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("space", ["kinematic", "displacement"])
-def test_guided_rollout_keeps_the_history_stays_nearer_the_log_and_trains(space):
+@pytest.mark.parametrize("space,target", [("kinematic", "best"), ("displacement", "recovery")])
+def test_guided_rollout_keeps_the_history_stays_nearer_the_log_and_trains(space, target):
     from niva.model.finetune import finetune_loss, guided_rollout
 
     model = tiny_model(action_space=space)
@@ -204,7 +204,43 @@ def test_guided_rollout_keeps_the_history_stays_nearer_the_log_and_trains(space)
     err = lambda p: (p[:, :, 11:, :2] - batch.pose[:, :, 11:, :2]).norm(dim=-1)[ok].mean()  # noqa: E731
     assert float(err(pose8)) < float(err(pose1))  # choosing the closest candidate keeps the rollout near the log
     model.train()
-    loss, logs = finetune_loss(model, batch, candidates=4, generator=g)
+    loss, logs = finetune_loss(model, batch, candidates=4, generator=g, target=target)
     assert torch.isfinite(loss) and float(logs["steps"]) > 0
     loss.backward()
     assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in model.blocks.parameters())
+
+
+def test_leader_features_see_the_car_ahead_and_the_red_light():
+    from niva.data.features import context_features
+
+    # agent 0 at x = 0 heading +x at 10 m/s; agent 1 20 m ahead at 6 m/s; agent 2 beside agent 0 (another lane)
+    T = 3
+    pose = torch.zeros(1, 3, T, 4)
+    for t in range(T):
+        pose[0, 0, t, 0] = 1.0 * t
+        pose[0, 1, t, 0] = 20.0 + 0.6 * t
+        pose[0, 2, t, :2] = torch.tensor([5.0 + t, 3.7])
+    valid = torch.ones(1, 3, T, dtype=torch.bool)
+    size = torch.tensor([[[4.5, 2.0, 1.5]] * 3])
+    sig_pose = torch.tensor([[[40.0, 0.0, 0.0], [40.0, 3.7, math.pi]]])  # a stop line ahead; one facing the other way
+    sig_state = torch.full((1, T, 2), 4)  # STOP
+    f = context_features(pose, valid, size, sig_pose, sig_state)
+    assert f.shape == (1, 3, T, 5)
+    has, gap, rel, red, red_d = f[0, 0, -1]
+    assert float(has) == 1.0
+    assert float(gap) * 20 == pytest.approx(20.0 + 1.2 - 2.0 - 4.5, abs=1e-4)  # bumper to bumper
+    assert float(rel) * 10 == pytest.approx(6.0 - 10.0, abs=1e-3)
+    assert float(red) == 1.0 and float(red_d) * 20 == pytest.approx(38.0, abs=1e-4)
+    assert float(f[0, 1, -1, 0]) == 0.0 and float(f[0, 1, -1, 1]) == 3.0  # nobody ahead of the leader
+    assert float(f[0, 2, -1, 3]) == 0.0  # the other lane's agent does not see a stop line facing it the other way
+    green = context_features(pose, valid, size, sig_pose, torch.full((1, T, 2), 6))
+    assert float(green[0, 0, -1, 3]) == 0.0
+
+
+def test_leader_features_model_cached_equals_reencoding():
+    model = tiny_model(leader_features=True)
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=2, num_steps=8, noise="fresh")
+    cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    reenc = ClosedLoopSampler(model, dataclasses.replace(opts, cached=False)).sample(batch, [1, 2])
+    torch.testing.assert_close(cached.pose, reenc.pose, atol=1e-4, rtol=0)

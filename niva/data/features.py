@@ -88,6 +88,76 @@ def agent_token_features(
     )
 
 
+# ----------------------------------------------------------------------------------------------- scene context
+CONTEXT_FEATURE_DIM = 5
+LEADER_RANGE = 60.0  # m ahead that a leader or a stop line is looked for
+RED_STATES = (1, 2, 4, 5, 7, 8)  # TrafficSignalLaneState: ARROW_STOP/CAUTION, STOP, CAUTION, FLASHING_STOP/CAUTION
+
+
+def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor, sig_pose: torch.Tensor | None,
+                     sig_state: torch.Tensor | None, t0: int = 0, dt: float = 0.1) -> torch.Tensor:
+    """Per agent-step features of what lies ahead [B,N,T,5] [choice beyond the paper, ``NivaConfig.leader_features``]:
+    a leader flag, the bumper gap to the nearest valid agent ahead in the agent's corridor / 20 m (3 = none within
+    60 m), the leader's longitudinal speed minus the agent's own / 10 m/s, a red-or-yellow-stop-line-ahead flag and
+    its distance / 20 m (3 = none).
+
+    Why: car following and stopping at a red light are what a closed loop must get right to avoid collisions and
+    violations, and a small model trained for minutes learns them from attention over raw neighbours only
+    slowly; these few numbers make the relation direct. They are computed from the poses of ALL agents at each
+    step (``pose`` [B,N,T,4], ``valid``, ``size`` [B,N,3]) and the signal states of that step (``sig_pose``
+    [B,L,3], ``sig_state`` [B,Ts,L], row ``t0 + t`` clamped), identically for logged and simulated steps.
+    """
+    B, N, T, _ = pose.shape
+    x, y, h = pose[..., 0], pose[..., 1], pose[..., 3]
+    c, s = torch.cos(h), torch.sin(h)
+    vel = torch.zeros_like(pose[..., :2])
+    ok = valid[..., 1:] & valid[..., :-1]
+    vel[..., 1:, :] = torch.where(ok[..., None], (pose[..., 1:, :2] - pose[..., :-1, :2]) / dt, torch.zeros_like(vel[..., 1:, :]))
+    own = vel[..., 0] * c + vel[..., 1] * s  # [B,N,T] longitudinal speed
+    # others j in the frame of agent i at each step: [B,T,N(i),N(j)]
+    xt, yt = x.transpose(1, 2), y.transpose(1, 2)
+    dx = xt[:, :, None, :] - xt[:, :, :, None]
+    dy = yt[:, :, None, :] - yt[:, :, :, None]
+    ct, st = c.transpose(1, 2)[..., None], s.transpose(1, 2)[..., None]
+    lx = ct * dx + st * dy
+    ly = -st * dx + ct * dy
+    width, length = size[..., 1], size[..., 0]  # [B,N]
+    corridor = 0.5 * (width[:, None, :, None] + width[:, None, None, :]) + 0.3
+    vt = valid.transpose(1, 2)
+    cand = (vt[:, :, None, :] & vt[:, :, :, None] & (lx > 0) & (lx < LEADER_RANGE) & (ly.abs() < corridor)
+            & ~torch.eye(N, dtype=torch.bool, device=pose.device))
+    dist = torch.where(cand, lx, torch.full_like(lx, float("inf")))
+    near, j = dist.min(-1)  # [B,T,N]
+    has = torch.isfinite(near)
+    gap = near - 0.5 * (length[:, None, :] + length.gather(1, j.reshape(B, -1)).reshape(B, T, N))
+    velt = vel.transpose(1, 2)  # [B,T,N,2]
+    lead_v = velt.gather(2, j[..., None].expand(B, T, N, 2))
+    lead_long = lead_v[..., 0] * ct[..., 0] + lead_v[..., 1] * st[..., 0]
+    rel = torch.where(has, lead_long - own.transpose(1, 2), torch.zeros_like(near))
+    gap_f = torch.where(has, (gap / 20.0).clamp(-1.0, 3.0), torch.full_like(near, 3.0))
+    feats = [has.float(), gap_f, (rel / 10.0).clamp(-3.0, 3.0)]
+    if sig_pose is None or sig_state is None or sig_pose.shape[1] == 0:
+        feats += [torch.zeros_like(near), torch.full_like(near, 3.0)]
+    else:
+        Ts = sig_state.shape[1]
+        rows = (torch.arange(T, device=pose.device) + t0).clamp(max=Ts - 1)
+        state = sig_state[:, rows]  # [B,T,L]
+        red = torch.zeros_like(state, dtype=torch.bool)
+        for r in RED_STATES:
+            red |= state == r
+        sx = sig_pose[:, None, None, :, 0] - xt[..., None]  # [B,T,N,L]
+        sy = sig_pose[:, None, None, :, 1] - yt[..., None]
+        slx = ct * sx + st * sy
+        sly = -st * sx + ct * sy
+        facing = torch.cos(sig_pose[:, None, None, :, 2] - h.transpose(1, 2)[..., None]) > 0.7
+        ahead = red[:, :, None, :] & facing & (slx > 0) & (slx < LEADER_RANGE) & (sly.abs() < 2.5)
+        sd = torch.where(ahead, slx, torch.full_like(slx, float("inf"))).min(-1).values
+        has_s = torch.isfinite(sd)
+        feats += [has_s.float(), torch.where(has_s, sd / 20.0, torch.full_like(sd, 3.0))]
+    out = torch.stack(feats, dim=-1).transpose(1, 2)  # [B,N,T,5]
+    return out * valid[..., None]
+
+
 # ----------------------------------------------------------------------------------------------- one scene
 
 

@@ -83,10 +83,11 @@ def ensure_validation_data(args: argparse.Namespace) -> str:
 
 
 def choose_policies(args: argparse.Namespace) -> list[str]:
-    from niva.sim.registry import available_policies
+    from niva.sim.registry import DIAGNOSTIC_POLICIES, available_policies
 
-    names = [p for p in args.policies.split(",") if p] if args.policies else available_policies()
-    if "niva" in names and not args.checkpoint:
+    names = [p for p in args.policies.split(",") if p] if args.policies else \
+        [p for p in available_policies() if p not in DIAGNOSTIC_POLICIES]
+    if any(n.startswith("niva") for n in names) and not args.checkpoint:
         # As `make submit-test` does: the default CPU checkpoint, trained first on a fresh clone and reused after
         # (sampler engineer's hook; `ensure_default_checkpoint` resumes an interrupted training).
         from niva.sim.niva_policy import ensure_default_checkpoint
@@ -144,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     failures = 0
     for name in policies:
         out = args.out / name
-        kwargs = {"checkpoint": args.checkpoint} if (args.checkpoint and name == "niva") else {}
+        kwargs = {"checkpoint": args.checkpoint} if (args.checkpoint and name.startswith("niva")) else {}
         t0 = time.perf_counter()
         summary = run_rollouts(name, data, out, num_rollouts=args.rollouts, seed=args.rollout_seed,
                                workers=max(1, args.workers), max_scenarios=max_scenarios,

@@ -53,6 +53,9 @@ class NivaConfig:
 
     # ---------------------------------------------------------------- inputs
     map_spacing: float = 1.0  # [choice] m: polylines are resampled to this point spacing.
+    # [choice beyond the paper] add "what lies ahead" to every agent token: leader gap and closing speed, red stop
+    # line ahead (niva.data.features.context_features). False = the paper's agent features only.
+    leader_features: bool = False
     map_points_per_token: int = 8  # [choice] resampled points per map token (one polyline segment, ~7 m).
     max_map_tokens: int = 2048  # [choice] map tokens kept per scene (those nearest the agents' current positions).
     max_agents: int = 128  # [choice] tracks kept per scene in training (sim agents first, then nearest).
@@ -96,6 +99,9 @@ class NivaConfig:
     finetune_steps: int = 0
     finetune_candidates: int = 8
     finetune_lr: float = 2e-4
+    # "best": train on the executed closest-of-K action itself (a plausible step on the model's own support);
+    # "recovery": on the step from the rolled-out state straight to the logged next pose (can be a jump)
+    finetune_target: str = "best"
     betas: tuple[float, float] = (0.9, 0.999)
     grad_clip: float = 1.0  # [choice] global gradient-norm clip.
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU).
@@ -110,6 +116,8 @@ class NivaConfig:
     def __post_init__(self) -> None:
         if self.action_space not in ("displacement", "kinematic"):
             raise ValueError(f"action_space must be 'displacement' (paper) or 'kinematic', got {self.action_space!r}")
+        if self.finetune_target not in ("best", "recovery"):
+            raise ValueError(f"finetune_target must be 'best' or 'recovery', got {self.finetune_target!r}")
         if self.sample_noise not in ("fixed", "fresh"):
             raise ValueError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
         if self.intention_prior not in ("global", "conditional"):

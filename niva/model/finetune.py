@@ -8,9 +8,12 @@ rollout fine-tuning, Zhang et al. 2024), in NIVA's continuous action space:
    intention and the mean style of the log; at every step it draws ``K`` candidate actions from its own
    predictive distribution and executes the one whose pose is closest to the logged pose of that step. The
    rollout stays near the log but visits the states the model itself produces.
-2. *Recovery targets*: from each rolled-out state, the action that reaches the logged next pose
-   (``niva.model.actions.recovery_actions``); the usual variational-EM loss (``Niva.loss(target_pose=...)``)
-   on the rolled-out batch then teaches the model to steer back onto the log from its own mistakes.
+2. *Targets* (``finetune_target``): "best" (default) - the executed closest-of-K action itself, so the model
+   raises the likelihood of its own best-tracking step from the states it visits (a plausible step, on its own
+   support; a winner-takes-all form of CAT-K's "closest token" target); or "recovery" - the action from each
+   rolled-out state straight to the logged next pose (``niva.model.actions.recovery_actions``,
+   ``Niva.loss(target_pose=...)``), which after a drift of decimetres asks for a physically implausible jump.
+   Either way the usual variational-EM loss runs on the rolled-out batch.
 
 ``finetune_loss(model, batch, K, generator)`` is one fine-tuning step's objective; ``niva.model.train`` runs it
 for ``finetune_steps`` steps after the teacher-forced schedule.
@@ -88,9 +91,12 @@ def guided_rollout(model, batch: NivaBatch, candidates: int, generator: torch.Ge
 
 
 def finetune_loss(model, batch: NivaBatch, candidates: int, generator: torch.Generator | None = None,
-                  train_model=None, constraints: bool = True):
-    """One closed-loop fine-tuning objective: ``(loss, logs)`` of the recovery targets on a guided rollout of
-    ``batch``. ``train_model``: the module to call for the loss (a DDP wrapper), default ``model``."""
+                  train_model=None, constraints: bool = True, target: str = "best"):
+    """One closed-loop fine-tuning objective: ``(loss, logs)`` on a guided rollout of ``batch``. ``target``:
+    "best" trains on the rollout's own executed (closest-of-K) actions, "recovery" on the steps from each rolled
+    state straight back to the logged next pose. ``train_model``: the module to call (a DDP wrapper)."""
     pose, valid = guided_rollout(model, batch, candidates, generator, constraints)
     rolled = dataclasses.replace(batch, pose=pose, valid=valid)
+    if target == "best":
+        return (train_model or model)(rolled)
     return (train_model or model)(rolled, target_pose=batch.pose, target_valid=batch.valid)

@@ -47,7 +47,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from niva.data.features import AGENT_FEATURE_DIM, NUM_MAP_TOKEN_TYPES, NivaBatch, agent_token_features
+from niva.data.features import (AGENT_FEATURE_DIM, CONTEXT_FEATURE_DIM, NUM_MAP_TOKEN_TYPES, NivaBatch,
+                                agent_token_features, context_features)
 from niva.model.actions import is_kinematic, kinematic_observation, recovery_actions, world_to_actions, wrap_angle
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
@@ -193,7 +194,8 @@ class AgentEncoder(nn.Module):
     def __init__(self, cfg: NivaConfig):
         super().__init__()
         self.type_emb = nn.Embedding(cfg.num_agent_types, 16)
-        self.mlp = MLP(16 + AGENT_FEATURE_DIM, cfg.d_model, cfg.d_model)
+        extra = CONTEXT_FEATURE_DIM if cfg.leader_features else 0
+        self.mlp = MLP(16 + AGENT_FEATURE_DIM + extra, cfg.d_model, cfg.d_model)
 
     def forward(self, feats: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
         t = self.type_emb(agent_type.clamp(0, self.type_emb.num_embeddings - 1))
@@ -345,6 +347,7 @@ class SceneContext:
     size: torch.Tensor  # [B, N, 3]
     agent_type: torch.Tensor  # [B, N]
     agent_mask: torch.Tensor  # [B, N]
+    sig_state: torch.Tensor | None = None  # [B, Ts, L] the states themselves (the leader features read them)
 
 
 @dataclass
@@ -513,14 +516,25 @@ class Niva(nn.Module):
         return SceneContext(
             map_emb=map_emb, map_pose=batch.map_pose, map_mask=batch.map_mask,
             sig_emb=sig_emb, sig_pose=batch.sig_pose, sig_valid=batch.sig_valid,
-            size=batch.size, agent_type=batch.agent_type, agent_mask=batch.agent_mask,
+            size=batch.size, agent_type=batch.agent_type, agent_mask=batch.agent_mask, sig_state=batch.sig_state,
         )
 
-    def _agent_tokens(self, pose, valid, ctx_size, agent_type):
-        """Tokens [B,N,T,D] of a pose sequence [B,N,T,4] (actions derived here, as in ``step``)."""
+    def _agent_tokens(self, pose, valid, ctx_size, agent_type, signals=None, t0: int = 0):
+        """Tokens [B,N,T,D] of a pose sequence [B,N,T,4] (actions derived here, as in ``step``). ``signals``:
+        ``(sig_pose [B,L,3], sig_state [B,Ts,L])`` and ``t0`` the absolute step of ``pose[:, :, 0]``, read by the
+        leader features (``cfg.leader_features``)."""
         actions, action_valid = world_to_actions(pose, valid)
         feats = agent_token_features(actions, action_valid, ctx_size[:, :, None, :], self.action_scale, self.cfg.dt)
+        if self.cfg.leader_features:
+            sig_pose, sig_state = signals if signals is not None else (None, None)
+            feats = torch.cat([feats, context_features(pose, valid, ctx_size, sig_pose, sig_state, t0,
+                                                       self.cfg.dt).to(feats.dtype)], dim=-1)
         return self.agent_encoder(feats, agent_type), actions, action_valid
+
+    def _batch_tokens(self, batch: NivaBatch):
+        """``_agent_tokens`` of a whole batch (its own signal states)."""
+        return self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type,
+                                  (batch.sig_pose, batch.sig_state))
 
     # ------------------------------------------------------------------------------------------ neighbours
     def _map_neighbours(self, ctx: SceneContext, q_xy, q_step, k):
@@ -714,7 +728,7 @@ class Niva(nn.Module):
         n_map = self.cfg.n_map if n_map is None else n_map
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
         ctx = self.encode_context(batch) if ctx is None else ctx
-        x, _, _ = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
+        x, _, _ = self._batch_tokens(batch)
         return self._predict_tokens(ctx, x, batch.pose, batch.valid, self._z_emb(z), b, n_map, n_agent, open_loop_only)
 
     def _predict_tokens(self, ctx, x, pose, valid, z_emb, b, n_map, n_agent, open_loop_only=False):
@@ -742,7 +756,7 @@ class Niva(nn.Module):
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
         B, N, T, _ = pose.shape
         z_emb = self._z_emb(z)
-        x, _, _ = self._agent_tokens(pose, valid, ctx.size, ctx.agent_type)
+        x, _, _ = self._agent_tokens(pose, valid, ctx.size, ctx.agent_type, (ctx.sig_pose, ctx.sig_state))
         time = torch.arange(T, device=x.device, dtype=x.dtype) * self.cfg.dt
         pose3 = pose[..., [0, 1, 3]]
         keys = None
@@ -779,7 +793,8 @@ class Niva(nn.Module):
         B, N, _ = pose.shape
         seq_pose = torch.stack([cache.last_pose, pose], dim=2)
         seq_valid = torch.stack([cache.last_valid, valid], dim=2)
-        x, _, _ = self._agent_tokens(seq_pose, seq_valid, cache.ctx.size, cache.ctx.agent_type)
+        x, _, _ = self._agent_tokens(seq_pose, seq_valid, cache.ctx.size, cache.ctx.agent_type,
+                                     (cache.ctx.sig_pose, cache.ctx.sig_state), t0=cache.t)
         x = x[:, :, 1:]  # [B,N,1,D]
         pose3 = pose[:, :, None][..., [0, 1, 3]]
         time = torch.full((B, N, 1), t * cfg.dt, device=pose.device, dtype=x.dtype)
@@ -818,7 +833,7 @@ class Niva(nn.Module):
         """``q(b) = N(mean, diag exp(log_var))`` [B,N,Sb] from one non-causal temporal-attention layer over the whole
         trajectory, queried at t = T_h (the current index)."""
         if tokens is None:
-            tokens, _, _ = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
+            tokens, _, _ = self._batch_tokens(batch)
         B, N, T, D = tokens.shape
         ti = self._recognition_index(batch)  # [B,N]
         q_tok = tokens.gather(2, ti[..., None, None].expand(B, N, 1, D))[:, :, 0]
@@ -859,7 +874,7 @@ class Niva(nn.Module):
         was = self.training
         self.train(False)
         try:
-            tokens, actions, action_valid = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
+            tokens, actions, action_valid = self._batch_tokens(batch)
             target, target_valid = self._targets(actions, action_valid, batch.agent_type)
             ll = self._open_loop_loglik(batch, tokens, target, target_valid)
             if self.cfg.estep_use_prior:
@@ -888,7 +903,7 @@ class Niva(nn.Module):
             return self.intention_prior().expand(B, N, -1)
         ctx = self.encode_context(batch) if ctx is None else ctx
         if tokens is None:
-            tokens, _, _ = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
+            tokens, _, _ = self._batch_tokens(batch)
         D = tokens.shape[-1]
         ti = self._prior_index(batch)
         tok = tokens.gather(2, ti[..., None, None].expand(B, N, 1, D))[:, :, 0]
@@ -929,7 +944,7 @@ class Niva(nn.Module):
         n_map = self.cfg.n_map if n_map is None else n_map
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
         ctx = self.encode_context(batch)
-        tokens, actions, action_valid = self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type)
+        tokens, actions, action_valid = self._batch_tokens(batch)
         if target_pose is None:
             target, tv = self._targets(actions, action_valid, batch.agent_type)
         else:  # closed-loop fine-tuning: from each (simulated) state, the step back onto the logged next pose

@@ -52,7 +52,7 @@ def data_fingerprint(data_dir: str | os.PathLike) -> dict[str, Any]:
         m = json.loads(manifest.read_text())
         if m.get("generator") == "niva-synth":
             return {"kind": "synthetic", "sha256": _sha(m), "generator_version": m.get("generator_version"),
-                    "profile": m.get("profile"), "seed": m.get("seed"), "counts": m.get("counts")}
+                    "profile": m.get("profile"), "seed": m.get("seed"), "counts": m.get("counts"), "manifest": m}
     shards = sorted((p.name, p.stat().st_size) for p in (data_dir / "training").glob("*.tfrecord*")) \
         if (data_dir / "training").is_dir() else []
     return {"kind": "womd", "sha256": _sha(shards), "training_shards": len(shards), "path": str(data_dir)}

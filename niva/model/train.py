@@ -415,7 +415,7 @@ def train(
                         from niva.model.finetune import finetune_loss
 
                         loss, logs = finetune_loss(model, batch, cfg.finetune_candidates, train_model=train_model,
-                                                   constraints=True)
+                                                   constraints=True, target=cfg.finetune_target)
                     else:
                         loss, logs = training_loss(train_model, batch)
                 optimizer.zero_grad(set_to_none=True)

@@ -68,7 +68,7 @@ class SimBatch:
     history_velocity: np.ndarray  # float32 [B, N, 11, 2]: vx, vy
     history_valid: np.ndarray  # bool [B, N, 11]
     size: np.ndarray  # float32 [B, N, 3]: length, width, height at step 10 (held for the future, as the metric does)
-    scenarios: tuple[ScenarioArrays, ...]  # history-only arrays (map, signals, all tracks): for model features
+    scenarios: tuple[ScenarioArrays, ...]  # history-only arrays (map, signals, all tracks; whole for oracles)
     agent_track_index: np.ndarray  # int64 [B, N]: index into scenarios[b].tracks (-1 for padding)
     logged_future: np.ndarray | None = None  # float32 [B, N, 80, 4]: only for policies with uses_logged_future
     logged_future_valid: np.ndarray | None = None  # bool [B, N, 80]
@@ -138,7 +138,9 @@ def build_batch(scenarios: Sequence[ScenarioArrays], seeds: Sequence[int], inclu
         seeds=np.asarray([int(s) for s in seeds], np.int64),
         object_id=object_id, object_type=object_type, agent_mask=mask, is_sdc=is_sdc, is_eval_agent=is_eval,
         history=history, history_velocity=velocity, history_valid=valid, size=size,
-        scenarios=tuple(history_only(arr) for arr in scenarios), agent_track_index=track_index,
+        # an oracle (include_future) gets the whole arrays; every other policy sees the history only
+        scenarios=tuple(arr if include_future else history_only(arr) for arr in scenarios),
+        agent_track_index=track_index,
         logged_future=future, logged_future_valid=future_valid,
     )
 

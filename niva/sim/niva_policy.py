@@ -161,8 +161,8 @@ class NivaPolicy(Policy):
             self.device, nb.agent_mask.shape[1], self.options.n_map or cfg.n_map, cfg.d_model)
         sampler = ClosedLoopSampler(self.model, dataclasses.replace(self.options, num_rollouts=num_rollouts,
                                                                     rows_per_call=rows))
-        controls = None
-        if self.intention or self.aggressiveness:
+        controls = self._latent_controls(nb)
+        if controls is None and (self.intention or self.aggressiveness):
             from niva.sim.control import agent_controls
 
             ids = [arr.tracks.object_id[scene.track_index] for arr, scene in zip(batch.scenarios, scenes)]
@@ -173,6 +173,10 @@ class NivaPolicy(Policy):
         state = sampler.start(nb, [int(s) for s in seeds], controls=controls)
         return {"sampler": sampler, "state": state, "rows": torch.from_numpy(index).to(self.device),
                 "origin": nb.origin.double(), "num_lanes": [s.sig_pose.shape[0] for s in scenes]}
+
+    def _latent_controls(self, nb) -> Controls | None:
+        """Latents every agent is given instead of drawn (None: drawn; the oracle subclass overrides this)."""
+        return None
 
     def _signals(self, st: dict[str, Any], t: int, obs: StepObservation) -> torch.Tensor | None:
         """The harness's states of this step as [B, L] (lanes not given keep the state in use)."""
@@ -209,3 +213,18 @@ class NivaPolicy(Policy):
         if self.aggressiveness:
             out["aggressiveness"] = {("all" if k is None else str(k)): v for k, v in self.aggressiveness.items()}
         return out
+
+
+class NivaOracleLatentsPolicy(NivaPolicy):
+    """NIVA with every agent's intention and style inferred from its LOGGED future (the E-step's ``argmax q(z)``
+    and ``E q(b)``, ``niva.sim.control.infer_factors``), the dynamics sampled as usual: a diagnostic bound on what
+    a perfect intention/style prior would give (README "Levers"). It reads the log, so it is an oracle (not
+    closed-loop compliant, never a submission) and not among eval-val's default policies."""
+
+    name = "niva-oracle-latents"
+    uses_logged_future = True
+
+    def _latent_controls(self, nb) -> Controls:
+        from niva.sim.control import infer_factors
+
+        return infer_factors(self.model, nb).controls()

@@ -18,7 +18,10 @@ _REGISTRY: dict[str, str] = {
     "constant-velocity": "niva.sim.baselines:ConstantVelocityPolicy",
     "log-replay": "niva.sim.baselines:LogReplayPolicy",
     "niva": "niva.sim.niva_policy:NivaPolicy",
+    "niva-oracle-latents": "niva.sim.niva_policy:NivaOracleLatentsPolicy",
 }
+# Diagnostic policies: available by name, left out of "every policy" defaults (eval-val) because they read the log.
+DIAGNOSTIC_POLICIES = frozenset({"niva-oracle-latents"})
 
 
 class UnknownPolicyError(KeyError):

@@ -445,6 +445,8 @@ class ClosedLoopSampler:
         ctx = state.ctx
         ctx.sig_emb[:, t:] = emb[:, None].to(ctx.sig_emb.dtype)
         ctx.sig_valid[:, t:] = ((s > 0) & state.sig_ok)[:, None]
+        if ctx.sig_state is not None and ctx.sig_state is not state.sig_state:
+            ctx.sig_state[:, t:] = s[:, None]
 
     # ------------------------------------------------------------------------------------------ whole run
     @torch.no_grad()

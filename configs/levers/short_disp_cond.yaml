@@ -1,0 +1,8 @@
+# Lever study, short budget (1,200 steps at batch 4): the paper's displacement actions + conditional intention prior.
+action_space: displacement
+intention_prior: conditional
+batch_size: 4
+max_steps: 1200
+warmup_steps: 60
+eval_every: 300
+checkpoint_every: 300

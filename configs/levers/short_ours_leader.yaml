@@ -1,0 +1,10 @@
+# Lever study, short budget (1,200 steps at batch 4): kinematic action space + conditional intention prior +
+# leader / red-light features in every agent token.
+action_space: kinematic
+intention_prior: conditional
+leader_features: true
+batch_size: 4
+max_steps: 1200
+warmup_steps: 60
+eval_every: 300
+checkpoint_every: 300
