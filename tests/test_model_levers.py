@@ -244,3 +244,74 @@ def test_leader_features_model_cached_equals_reencoding():
     cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
     reenc = ClosedLoopSampler(model, dataclasses.replace(opts, cached=False)).sample(batch, [1, 2])
     torch.testing.assert_close(cached.pose, reenc.pose, atol=1e-4, rtol=0)
+
+
+def test_lane_features_offset_heading_error_and_the_turn_ahead():
+    from niva.data.features import lane_features
+
+    # a lane along +x (tokens every 7 m) that curves left after x = 21; the agent 0.6 m left of it, yawed 0.1 rad
+    cents = [(7.0 * k, 0.0, 0.0) for k in range(4)] + [(29.0, 2.0, 0.8)]
+    map_pose = torch.tensor([cents])
+    lanes = torch.ones(1, len(cents), dtype=torch.bool)
+    pose = torch.tensor([[[[14.0, 0.6, 0.0, 0.1]], [[20.0, 0.0, 0.0, 0.0]]]])  # [B=1, N=2, T=1, 4]
+    f = lane_features(pose, torch.ones(1, 2, 1, dtype=torch.bool), map_pose, lanes)
+    found, off, err, ahead = f[0, 0, 0]
+    assert float(found) == 1.0
+    assert float(off) * 2 == pytest.approx(0.6, abs=1e-5)  # left of the lane: positive
+    assert float(err) * 0.5 == pytest.approx(-0.1, abs=1e-5)  # the lane points 0.1 rad right of the heading
+    assert float(f[0, 1, 0, 3]) * 0.5 == pytest.approx(0.8, abs=1e-4)  # 9 m ahead the lane curves left
+    other_way = lane_features(pose.clone().index_fill_(-1, torch.tensor([3]), math.pi),
+                              torch.ones(1, 2, 1, dtype=torch.bool), map_pose, lanes)
+    assert float(other_way[0, 0, 0, 0]) == 0.0  # a lane running the other way is not the agent's
+
+
+def test_all_context_features_cached_equals_reencoding():
+    model = tiny_model(leader_features=True, lane_features=True, action_space="kinematic")
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=2, num_steps=8, noise="fresh")
+    cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    reenc = ClosedLoopSampler(model, dataclasses.replace(opts, cached=False)).sample(batch, [1, 2])
+    torch.testing.assert_close(cached.pose, reenc.pose, atol=1e-4, rtol=0)
+
+
+def test_cpu_profile_yaml_is_the_python_profile():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    assert NivaConfig.profile("cpu").replace() == NivaConfig().replace(
+        **{k: getattr(NivaConfig.from_yaml(root / "configs/train_cpu.yaml"), k) for k in
+           __import__("yaml").safe_load((root / "configs/train_cpu.yaml").read_text())})
+
+
+def test_cap_to_gap_stops_a_follower_short_of_its_leader():
+    from niva.model.actions import cap_to_gap
+
+    action = torch.tensor([[1.5, 0.0, 0.0, 0.02], [1.5, 0.0, 0.0, 0.0], [0.2, 0.0, 0.0, 0.0], [1.5, 0.0, 0.0, 0.0]])
+    gap = torch.tensor([2.0, 0.5, 2.0, 0.5])
+    lead_dx = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    apply = torch.tensor([True, True, True, False])
+    out = cap_to_gap(action, gap, lead_dx, apply, min_gap=1.0)
+    assert out[0, 0] == pytest.approx(1.0) and out[0, 1] == pytest.approx(torch.tan(torch.tensor(0.01)) * 1.0)
+    assert float(out[1, 0]) == 0.0  # already inside the gap: it stops (never backs into the follower behind)
+    assert torch.equal(out[2], action[2]) and torch.equal(out[3], action[3])  # far enough / not applied
+
+
+def test_safety_gap_option_never_closes_a_gap_below_the_minimum_more_than_the_free_model():
+    from niva.data.features import nearest_leader
+
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=3, num_steps=12, noise="fresh")
+    free = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    held = ClosedLoopSampler(model, dataclasses.replace(opts, safety_gap=1.0)).sample(batch, [1, 2])
+    B, R, N, T, _ = held.pose.shape
+    size = batch.size[:, None].expand(B, R, N, 3).reshape(B * R, N, 3)
+    sim = held.simulated[:, None].expand(B, R, N).reshape(B * R, N)
+    kin = model.kinematic_mask(batch.agent_type)[:, None].expand(B, R, N).reshape(B * R, N)
+
+    def worst_gap(res):
+        has, gap, _ = nearest_leader(res.pose.reshape(B * R, N, T, 4), sim[..., None].expand(-1, -1, T), size)
+        keep = has & (kin & sim)[:, None]
+        return float(gap[keep].min()) if bool(keep.any()) else float("inf")
+
+    assert worst_gap(held) >= min(worst_gap(free), 1.0) - 0.05

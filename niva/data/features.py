@@ -94,6 +94,31 @@ LEADER_RANGE = 60.0  # m ahead that a leader or a stop line is looked for
 RED_STATES = (1, 2, 4, 5, 7, 8)  # TrafficSignalLaneState: ARROW_STOP/CAUTION, STOP, CAUTION, FLASHING_STOP/CAUTION
 
 
+def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The nearest valid agent ahead in each agent's corridor at each step: ``(has [B,T,N], bumper gap [B,T,N] in
+    m, leader index [B,T,N])`` for poses [B,N,T,4], ``valid`` [B,N,T], ``size`` [B,N,3] (length, width, height).
+    Ahead: 0 < longitudinal offset < ``LEADER_RANGE`` in the agent's frame, lateral offset under half the two
+    widths + 0.3 m."""
+    B, N, T, _ = pose.shape
+    h = pose[..., 3]
+    xt, yt = pose[..., 0].transpose(1, 2), pose[..., 1].transpose(1, 2)
+    dx = xt[:, :, None, :] - xt[:, :, :, None]
+    dy = yt[:, :, None, :] - yt[:, :, :, None]
+    ct, st = torch.cos(h).transpose(1, 2)[..., None], torch.sin(h).transpose(1, 2)[..., None]
+    lx = ct * dx + st * dy
+    ly = -st * dx + ct * dy
+    width, length = size[..., 1], size[..., 0]  # [B,N]
+    corridor = 0.5 * (width[:, None, :, None] + width[:, None, None, :]) + 0.3
+    vt = valid.transpose(1, 2)
+    cand = (vt[:, :, None, :] & vt[:, :, :, None] & (lx > 0) & (lx < LEADER_RANGE) & (ly.abs() < corridor)
+            & ~torch.eye(N, dtype=torch.bool, device=pose.device))
+    near, j = torch.where(cand, lx, torch.full_like(lx, float("inf"))).min(-1)  # [B,T,N]
+    has = torch.isfinite(near)
+    gap = near - 0.5 * (length[:, None, :] + length.gather(1, j.reshape(B, -1)).reshape(B, T, N))
+    return has, gap, j
+
+
 def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor, sig_pose: torch.Tensor | None,
                      sig_state: torch.Tensor | None, t0: int = 0, dt: float = 0.1) -> torch.Tensor:
     """Per agent-step features of what lies ahead [B,N,T,5] [choice beyond the paper, ``NivaConfig.leader_features``]:
@@ -114,22 +139,10 @@ def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
     ok = valid[..., 1:] & valid[..., :-1]
     vel[..., 1:, :] = torch.where(ok[..., None], (pose[..., 1:, :2] - pose[..., :-1, :2]) / dt, torch.zeros_like(vel[..., 1:, :]))
     own = vel[..., 0] * c + vel[..., 1] * s  # [B,N,T] longitudinal speed
-    # others j in the frame of agent i at each step: [B,T,N(i),N(j)]
     xt, yt = x.transpose(1, 2), y.transpose(1, 2)
-    dx = xt[:, :, None, :] - xt[:, :, :, None]
-    dy = yt[:, :, None, :] - yt[:, :, :, None]
     ct, st = c.transpose(1, 2)[..., None], s.transpose(1, 2)[..., None]
-    lx = ct * dx + st * dy
-    ly = -st * dx + ct * dy
-    width, length = size[..., 1], size[..., 0]  # [B,N]
-    corridor = 0.5 * (width[:, None, :, None] + width[:, None, None, :]) + 0.3
-    vt = valid.transpose(1, 2)
-    cand = (vt[:, :, None, :] & vt[:, :, :, None] & (lx > 0) & (lx < LEADER_RANGE) & (ly.abs() < corridor)
-            & ~torch.eye(N, dtype=torch.bool, device=pose.device))
-    dist = torch.where(cand, lx, torch.full_like(lx, float("inf")))
-    near, j = dist.min(-1)  # [B,T,N]
-    has = torch.isfinite(near)
-    gap = near - 0.5 * (length[:, None, :] + length.gather(1, j.reshape(B, -1)).reshape(B, T, N))
+    has, gap, j = nearest_leader(pose, valid, size)
+    near = gap
     velt = vel.transpose(1, 2)  # [B,T,N,2]
     lead_v = velt.gather(2, j[..., None].expand(B, T, N, 2))
     lead_long = lead_v[..., 0] * ct[..., 0] + lead_v[..., 1] * st[..., 0]
@@ -155,6 +168,53 @@ def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
         has_s = torch.isfinite(sd)
         feats += [has_s.float(), torch.where(has_s, sd / 20.0, torch.full_like(sd, 3.0))]
     out = torch.stack(feats, dim=-1).transpose(1, 2)  # [B,N,T,5]
+    return out * valid[..., None]
+
+
+LANE_FEATURE_DIM = 4
+LANE_TOKEN_TYPES = (1, 2, 3, 4)  # map token types of lane centres (MapType.LANE + subtype)
+
+
+def lane_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> torch.Tensor:
+    """bool [B,M]: the map tokens that are lane centres."""
+    lane = torch.zeros_like(map_mask)
+    for t in LANE_TOKEN_TYPES:
+        lane |= map_type == t
+    return lane & map_mask
+
+
+def lane_features(pose: torch.Tensor, valid: torch.Tensor, map_pose: torch.Tensor, lanes: torch.Tensor) -> torch.Tensor:
+    """Per agent-step lane-relative features [B,N,T,4] [choice beyond the paper, ``NivaConfig.lane_features``]: a
+    found flag, the signed lateral offset from the nearest lane centre running the agent's way / 2 m, that lane's
+    direction minus the heading / 0.5 rad, and the direction of the lane ~8-20 m ahead minus the heading / 0.5 rad
+    (the curve or turn to come). Why: keeping to a lane is the first thing a closed loop must get right, and a
+    small model finds the right one among its nearest map tokens only slowly; the numbers make it a feedback a
+    controller would use. Lane tokens are ~7 m segments (``map_pose`` [B,M,3]: centre and direction; ``lanes``
+    [B,M] bool); computed identically for logged and simulated steps."""
+    B, N, T, _ = pose.shape
+    x, y, h = pose[..., 0], pose[..., 1], pose[..., 3]  # [B,N,T]
+    cx, cy, cd = (map_pose[:, None, None, :, k] for k in range(3))  # [B,1,1,M]
+    ex, ey = x[..., None] - cx, y[..., None] - cy  # agent - token centre
+    c, s = torch.cos(h)[..., None], torch.sin(h)[..., None]
+    lx = -(c * ex + s * ey)  # token centre ahead of the agent (agent frame)
+    ly = -(-s * ex + c * ey)
+    dth = torch.remainder(cd - h[..., None] + math.pi, 2 * math.pi) - math.pi
+    offset = torch.cos(cd) * ey - torch.sin(cd) * ex  # agent left of the lane line: positive
+    lane = lanes[:, None, None, :]
+    near = lane & (dth.abs() < 0.8) & (lx.abs() < 6.0) & (ly.abs() < 4.0)
+    score = torch.where(near, offset.abs() + lx.abs() * 0.1, torch.full_like(offset, float("inf")))
+    best, j = score.min(-1)
+    found = torch.isfinite(best)
+    off = offset.gather(-1, j[..., None])[..., 0]
+    err = dth.gather(-1, j[..., None])[..., 0]
+    ahead = lane & (lx > 8.0) & (lx < 20.0) & (ly.abs() < 6.0) & (dth.abs() < 1.3)
+    a_score = torch.where(ahead, ly.abs(), torch.full_like(ly, float("inf")))
+    a_best, ja = a_score.min(-1)
+    a_err = torch.where(torch.isfinite(a_best), dth.gather(-1, ja[..., None])[..., 0], err)
+    zero = torch.zeros_like(off)
+    out = torch.stack([found.float(), torch.where(found, (off / 2.0).clamp(-2, 2), zero),
+                       torch.where(found, (err / 0.5).clamp(-3, 3), zero),
+                       torch.where(found | torch.isfinite(a_best), (a_err / 0.5).clamp(-3, 3), zero)], dim=-1)
     return out * valid[..., None]
 
 

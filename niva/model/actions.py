@@ -120,6 +120,18 @@ def max_curvature(agent_type: torch.Tensor) -> torch.Tensor:
     return torch.where(agent_type == 3, torch.full_like(out, MAX_CURVATURE[3]), out)
 
 
+def cap_to_gap(action: torch.Tensor, gap: torch.Tensor, lead_dx: torch.Tensor, apply: torch.Tensor,
+               min_gap: float) -> torch.Tensor:
+    """Cap the longitudinal step of ``action`` [..., 4] where ``apply`` so that the bumper ``gap`` to the leader,
+    which advances by ``lead_dx`` (its last step), stays at least ``min_gap``: ``dx <= max(gap + lead_dx - min_gap,
+    0)``, the no-slip ``dy`` recomputed. The sampler's optional safety rule (``SamplerOptions.safety_gap``)."""
+    cap = (gap + lead_dx.clamp(min=0.0) - min_gap).clamp(min=0.0)
+    limit = apply & (action[..., 0] > cap)
+    dx = torch.where(limit, cap, action[..., 0])
+    dy = torch.where(limit, dx * torch.tan(0.5 * action[..., 3]), action[..., 1])
+    return torch.stack([dx, dy, action[..., 2], action[..., 3]], dim=-1)
+
+
 def kinematic_observation(actions: torch.Tensor, action_valid: torch.Tensor, kinematic: torch.Tensor,
                           prev_actions: torch.Tensor | None = None, prev_valid: torch.Tensor | None = None,
                           ) -> tuple[torch.Tensor, torch.Tensor]:

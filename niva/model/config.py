@@ -56,6 +56,9 @@ class NivaConfig:
     # [choice beyond the paper] add "what lies ahead" to every agent token: leader gap and closing speed, red stop
     # line ahead (niva.data.features.context_features). False = the paper's agent features only.
     leader_features: bool = False
+    # [choice beyond the paper] add the nearest matching lane's lateral offset, heading error and the lane
+    # direction ahead to every agent token (niva.data.features.lane_features). False = the paper's.
+    lane_features: bool = False
     map_points_per_token: int = 8  # [choice] resampled points per map token (one polyline segment, ~7 m).
     max_map_tokens: int = 2048  # [choice] map tokens kept per scene (those nearest the agents' current positions).
     max_agents: int = 128  # [choice] tracks kept per scene in training (sim agents first, then nearest).
@@ -82,6 +85,9 @@ class NivaConfig:
     # [choice beyond the paper] displacement space only: project each sampled step of a vehicle / cyclist onto the
     # motion constraints of the kinematic space (no slip, bounded curvature, no reversing beyond jitter).
     sample_constraints: bool = False
+    # [choice beyond the paper] kinematic space: cap a vehicle's step to keep this bumper gap (m) to its leader;
+    # 0 = off (the learned model alone). A rule, not learned: measured as a lever.
+    sample_safety_gap: float = 0.0
 
     # ---------------------------------------------------------------- training (variational EM)
     estep_use_prior: bool = False  # [choice] q(z) = softmax(loglik) as the spec; True adds log pi.
@@ -182,8 +188,20 @@ class NivaConfig:
         raise ValueError(f"unknown profile {name!r}; choose paper, cpu or tiny")
 
 
-# The CPU profile: a narrower model on a short schedule so `make train` finishes in minutes on 2 cores.
+# The CPU profile (`make train`, the shipped models/niva_cpu.pt): a narrower model trained for about an hour on 2
+# cores, with the levers that made it a simulator on the synthetic benchmark (README "NIVA as a simulator"): the
+# kinematic action space, the conditional intention prior, leader and lane features, closed-loop fine-tuning, fresh
+# sampling noise and the 2 m safety gap at sampling time. `paper` keeps the paper's choices.
 CPU_PROFILE: dict[str, Any] = dict(
+    action_space="kinematic",
+    intention_prior="conditional",
+    leader_features=True,
+    lane_features=True,
+    sample_noise="fresh",
+    sample_safety_gap=2.0,
+    finetune_steps=300,
+    finetune_candidates=8,
+    finetune_lr=2e-4,
     d_model=32,
     n_heads=2,
     n_temporal_layers=2,
@@ -193,13 +211,13 @@ CPU_PROFILE: dict[str, Any] = dict(
     fourier_features=8,
     max_map_tokens=256,
     max_agents=24,
-    batch_size=2,
+    batch_size=4,
     lr=2e-3,
     min_lr=2e-5,
-    warmup_steps=40,
-    max_steps=400,
+    warmup_steps=60,
+    max_steps=1600,
     checkpoint_every=100,
-    eval_every=100,
+    eval_every=200,
     eval_scenarios=24,
     log_every=10,
     num_workers=0,

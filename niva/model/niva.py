@@ -47,8 +47,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from niva.data.features import (AGENT_FEATURE_DIM, CONTEXT_FEATURE_DIM, NUM_MAP_TOKEN_TYPES, NivaBatch,
-                                agent_token_features, context_features)
+from niva.data.features import (AGENT_FEATURE_DIM, CONTEXT_FEATURE_DIM, LANE_FEATURE_DIM, NUM_MAP_TOKEN_TYPES,
+                                NivaBatch, agent_token_features, context_features, lane_features, lane_mask)
 from niva.model.actions import is_kinematic, kinematic_observation, recovery_actions, world_to_actions, wrap_angle
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
@@ -194,7 +194,7 @@ class AgentEncoder(nn.Module):
     def __init__(self, cfg: NivaConfig):
         super().__init__()
         self.type_emb = nn.Embedding(cfg.num_agent_types, 16)
-        extra = CONTEXT_FEATURE_DIM if cfg.leader_features else 0
+        extra = (CONTEXT_FEATURE_DIM if cfg.leader_features else 0) + (LANE_FEATURE_DIM if cfg.lane_features else 0)
         self.mlp = MLP(16 + AGENT_FEATURE_DIM + extra, cfg.d_model, cfg.d_model)
 
     def forward(self, feats: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
@@ -348,6 +348,7 @@ class SceneContext:
     agent_type: torch.Tensor  # [B, N]
     agent_mask: torch.Tensor  # [B, N]
     sig_state: torch.Tensor | None = None  # [B, Ts, L] the states themselves (the leader features read them)
+    lanes: torch.Tensor | None = None  # [B, M] bool: lane-centre tokens (the lane features read them)
 
 
 @dataclass
@@ -517,24 +518,29 @@ class Niva(nn.Module):
             map_emb=map_emb, map_pose=batch.map_pose, map_mask=batch.map_mask,
             sig_emb=sig_emb, sig_pose=batch.sig_pose, sig_valid=batch.sig_valid,
             size=batch.size, agent_type=batch.agent_type, agent_mask=batch.agent_mask, sig_state=batch.sig_state,
+            lanes=lane_mask(batch.map_type, batch.map_mask),
         )
 
-    def _agent_tokens(self, pose, valid, ctx_size, agent_type, signals=None, t0: int = 0):
+    def _agent_tokens(self, pose, valid, ctx_size, agent_type, signals=None, t0: int = 0, lanes=None):
         """Tokens [B,N,T,D] of a pose sequence [B,N,T,4] (actions derived here, as in ``step``). ``signals``:
         ``(sig_pose [B,L,3], sig_state [B,Ts,L])`` and ``t0`` the absolute step of ``pose[:, :, 0]``, read by the
-        leader features (``cfg.leader_features``)."""
+        leader features (``cfg.leader_features``); ``lanes``: ``(map_pose [B,M,3], lane mask [B,M])`` for the lane
+        features (``cfg.lane_features``)."""
         actions, action_valid = world_to_actions(pose, valid)
         feats = agent_token_features(actions, action_valid, ctx_size[:, :, None, :], self.action_scale, self.cfg.dt)
         if self.cfg.leader_features:
             sig_pose, sig_state = signals if signals is not None else (None, None)
             feats = torch.cat([feats, context_features(pose, valid, ctx_size, sig_pose, sig_state, t0,
                                                        self.cfg.dt).to(feats.dtype)], dim=-1)
+        if self.cfg.lane_features:
+            feats = torch.cat([feats, lane_features(pose, valid, *lanes).to(feats.dtype)], dim=-1)
         return self.agent_encoder(feats, agent_type), actions, action_valid
 
     def _batch_tokens(self, batch: NivaBatch):
         """``_agent_tokens`` of a whole batch (its own signal states)."""
         return self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type,
-                                  (batch.sig_pose, batch.sig_state))
+                                  (batch.sig_pose, batch.sig_state),
+                                  lanes=(batch.map_pose, lane_mask(batch.map_type, batch.map_mask)))
 
     # ------------------------------------------------------------------------------------------ neighbours
     def _map_neighbours(self, ctx: SceneContext, q_xy, q_step, k):
@@ -756,7 +762,8 @@ class Niva(nn.Module):
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
         B, N, T, _ = pose.shape
         z_emb = self._z_emb(z)
-        x, _, _ = self._agent_tokens(pose, valid, ctx.size, ctx.agent_type, (ctx.sig_pose, ctx.sig_state))
+        x, _, _ = self._agent_tokens(pose, valid, ctx.size, ctx.agent_type, (ctx.sig_pose, ctx.sig_state),
+                                     lanes=(ctx.map_pose, ctx.lanes))
         time = torch.arange(T, device=x.device, dtype=x.dtype) * self.cfg.dt
         pose3 = pose[..., [0, 1, 3]]
         keys = None
@@ -794,7 +801,8 @@ class Niva(nn.Module):
         seq_pose = torch.stack([cache.last_pose, pose], dim=2)
         seq_valid = torch.stack([cache.last_valid, valid], dim=2)
         x, _, _ = self._agent_tokens(seq_pose, seq_valid, cache.ctx.size, cache.ctx.agent_type,
-                                     (cache.ctx.sig_pose, cache.ctx.sig_state), t0=cache.t)
+                                     (cache.ctx.sig_pose, cache.ctx.sig_state), t0=cache.t,
+                                     lanes=(cache.ctx.map_pose, cache.ctx.lanes))
         x = x[:, :, 1:]  # [B,N,1,D]
         pose3 = pose[:, :, None][..., [0, 1, 3]]
         time = torch.full((B, N, 1), t * cfg.dt, device=pose.device, dtype=x.dtype)

@@ -26,7 +26,7 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "niva_cpu.
 # Fields that change how a run is executed or logged, never the trained function.
 RUN_ONLY_FIELDS = frozenset({"checkpoint_every", "eval_every", "eval_scenarios", "log_every", "num_workers",
                              "n_map", "n_agent", "sample_noise", "sample_temperature",
-                             "sample_constraints"})
+                             "sample_constraints", "sample_safety_gap"})
 RETRAIN = "retrain it with `make train` (about {minutes} min on 2 cores) or pass --checkpoint PATH"
 
 

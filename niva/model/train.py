@@ -35,7 +35,8 @@ from niva.model.niva import Niva
 DEFAULT_CPU_CHECKPOINT = Path("checkpoints/niva_cpu/last.pt")
 # Fields a resumed run may change (e.g. train longer); anything else must match the checkpoint.
 RESUMABLE_CHANGES = frozenset({"max_steps", "epochs", "eval_every", "checkpoint_every", "log_every", "eval_scenarios",
-                               "num_workers", "finetune_steps"})
+                               "num_workers", "finetune_steps", "sample_noise", "sample_temperature",
+                               "sample_constraints", "sample_safety_gap"})
 LOG_KEYS = ("loss", "nll", "nll_open", "nll_future", "kl_z", "kl_b")
 
 
@@ -318,6 +319,7 @@ def train(
     optimizer = make_optimizer(model, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, pretrain_steps))
     step = 0
+    resumed_provenance: dict[str, Any] = {}
     history: list[dict[str, Any]] = []
     val_initial: dict[str, float] = {}
     ckpt_path = out_dir / "last.pt"
@@ -337,6 +339,7 @@ def train(
         scheduler.load_state_dict(state["scheduler"])
         step = int(state["step"])
         history = list(state.get("history", []))
+        resumed_provenance = dict(state.get("provenance") or {})
         val_initial = dict(state.get("val_initial", {}))
         set_rng_state(state["rng"])
     train_model = model
@@ -372,15 +375,20 @@ def train(
 
     from niva.model.provenance import config_fingerprint, machine
 
-    prov: dict[str, Any] = {**(provenance or {}), "config": cfg.to_dict(), "config_fingerprint": config_fingerprint(cfg),
-                            "machine": machine(), "device": str(dev), "world_size": world}
+    earlier = resumed_provenance
+    prov: dict[str, Any] = {**earlier, **(provenance or {}), "config": cfg.to_dict(),
+                            "config_fingerprint": config_fingerprint(cfg), "machine": machine(), "device": str(dev),
+                            "world_size": world}
+    if earlier.get("command") and earlier.get("command") != prov.get("command"):
+        prov["earlier_commands"] = [*earlier.get("earlier_commands", []), earlier["command"]]
+    earlier_wall = float(earlier.get("wall_s") or 0.0)
 
     def checkpoint(at_step: int, wall_s: float | None = None) -> None:
         if is_main:
             prov.update(steps=at_step, batch_size=cfg.batch_size, num_train_scenarios=len(indices),
                         val_final=history[-1] if history else None)
             if wall_s is not None:
-                prov["wall_s"] = wall_s
+                prov["wall_s"] = earlier_wall + wall_s  # all sessions of a resumed run
             save_checkpoint(ckpt_path, model, optimizer, scheduler, at_step,
                             {"history": history, "val_initial": val_initial, "data_ratio": data_ratio,
                              "num_train_scenarios": len(indices), "provenance": prov})

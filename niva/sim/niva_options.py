@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import argparse
 
-_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "intention", "aggressiveness",
-            "style_direction")
+_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "intention",
+            "aggressiveness", "style_direction")
 
 
 def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,6 +22,9 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--constraints", choices=("true", "false"), default=None,
                    help="displacement-space checkpoints: project vehicle/cyclist steps onto the kinematic motion "
                         "constraints (default: the checkpoint's sample_constraints)")
+    g.add_argument("--safety-gap", type=float, default=None, metavar="M",
+                   help="kinematic-space checkpoints: cap vehicle steps to keep M metres to the leader (0 = off; "
+                        "default: the checkpoint's sample_safety_gap)")
     g.add_argument("--intention", default=None, metavar="K|ID=K,...",
                    help="fix the intention index for every agent (K) or per object id (ID=K,...)")
     g.add_argument("--aggressiveness", default=None, metavar="S|ID=S,...",

@@ -37,8 +37,8 @@ from typing import Literal
 import numpy as np
 import torch
 
-from niva.data.features import NivaBatch, take_agents
-from niva.model.actions import actions_to_world, is_kinematic, kinematic_action, max_curvature, world_to_actions
+from niva.data.features import NivaBatch, nearest_leader, take_agents
+from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, kinematic_action, max_curvature, world_to_actions
 
 NoiseMode = Literal["fixed", "fresh"]
 
@@ -59,6 +59,10 @@ class SamplerOptions:
     # bounded curvature, no reversing beyond jitter; niva.model.actions.kinematic_action). The kinematic action
     # space always has them.
     constraints: bool = False
+    # kinematic action space: a vehicle's / cyclist's step is capped so that its bumper gap to the agent ahead in
+    # its corridor (as it stood after the last step, the leader advancing by its own last step) stays at least this
+    # many metres; 0 = off (the model alone). A rule on top of the learned model - see README "Levers".
+    safety_gap: float = 0.0
     # Scene-rollout rows per network call (None = all B*R rows at once). On a GPU one call is fastest; on a CPU the
     # map attention of 32 rollouts x N agents x n_map neighbours spills the caches and smaller chunks are faster
     # (see `auto_rows_per_call`). Chunking never changes the result beyond float round-off.
@@ -378,6 +382,8 @@ class ClosedLoopSampler:
             scale = model.observation_scale(state.batch.agent_type)
             curvature = max_curvature(state.batch.agent_type)
             action = kinematic_action(o * scale, state.last_dx, kin, curvature)
+            if opt.safety_gap > 0:
+                action = self._keep_gap(state, action, kin)
         if state.conditioning is not None and bool(state.conditioning.mask[:, :, k].any()):
             obs_pose = state.conditioning.pose[:, :, k]
             obs_action, _ = world_to_actions(torch.stack([state.last_pose, obs_pose], dim=2))
@@ -431,6 +437,12 @@ class ClosedLoopSampler:
         state = dataclasses.replace(state, pred=next_pred, caches=caches, batch=batch, last_pose=pose, k=k + 1,
                                     full_pose=full_pose, last_dx=last_dx)
         return full_pose.reshape(B, R, -1, 4), state
+
+    def _keep_gap(self, state: SamplerState, action: torch.Tensor, kin: torch.Tensor) -> torch.Tensor:
+        """Cap kinematic agents' longitudinal steps so the bumper gap to their leader stays >= ``safety_gap``."""
+        has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size)
+        has, gap, j = has[:, 0], gap[:, 0], j[:, 0]  # [BR, N]
+        return cap_to_gap(action, gap, state.last_dx.gather(1, j), has & kin & state.simulated, self.options.safety_gap)
 
     def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> None:
         """Overwrite signal rows t.. (held until the next update) with the harness's states [B, L] of step t."""
