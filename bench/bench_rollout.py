@@ -52,7 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="auto", help="cpu | cuda | auto")
     p.add_argument("--model", default="auto",
-                   help="cpu | paper | PATH.pt (auto: on CPU the `make train` checkpoint if present, else the cpu "
+                   help="cpu | paper | PATH.pt (auto: on CPU the shipped models/niva_cpu.pt if present, else the cpu "
                         "profile; on GPU the paper configuration). Speed does not depend on the weights.")
     p.add_argument("--scenarios", type=int, default=None, help="scenarios (default: 1 on CPU, 8 on GPU)")
     p.add_argument("--agents", type=int, default=None,
@@ -87,7 +87,7 @@ def generated_scenes(n: int, agents: int | None, cfg: NivaConfig) -> list[SceneF
 
 def load_model(spec: str, device: torch.device) -> tuple[Niva, str]:
     if spec == "auto":
-        default = ROOT / "checkpoints" / "niva_cpu" / "last.pt"
+        default = ROOT / "models" / "niva_cpu.pt"  # the shipped default checkpoint
         spec = "paper" if device.type == "cuda" else (str(default) if default.is_file() else "cpu")
     if spec in ("cpu", "paper", "tiny"):
         torch.manual_seed(0)
@@ -167,7 +167,10 @@ def main(argv=None) -> int:
     T_b = min(T, args.reencode_steps or (T if gpu else 20))
     seeds = list(range(B))
     rows = auto_rows_per_call(device, N, cfg.n_map, cfg.d_model)
-    base = SamplerOptions(num_rollouts=R, num_steps=T, rows_per_call=rows)
+    # the checkpoint's own sampling defaults (noise, temperature, constraints, safety gap): what eval-val runs
+    base = SamplerOptions(num_rollouts=R, num_steps=T, rows_per_call=rows, noise=cfg.sample_noise,
+                          noise_scale=cfg.sample_temperature, constraints=cfg.sample_constraints,
+                          safety_gap=cfg.sample_safety_gap)
     sims = [int(s.is_sim.sum()) for s in scenes]
     print(f"NIVA rollout benchmark: {model_desc}, {model.num_parameters():,} parameters, device {device}"
           f"{' (' + torch.cuda.get_device_name(device) + ')' if gpu else ''}, torch threads {torch.get_num_threads()}")

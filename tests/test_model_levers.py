@@ -237,15 +237,6 @@ def test_leader_features_see_the_car_ahead_and_the_red_light():
     assert float(green[0, 0, -1, 3]) == 0.0
 
 
-def test_leader_features_model_cached_equals_reencoding():
-    model = tiny_model(leader_features=True)
-    batch = batch_for(model, scenarios(2))
-    opts = SamplerOptions(num_rollouts=2, num_steps=8, noise="fresh")
-    cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
-    reenc = ClosedLoopSampler(model, dataclasses.replace(opts, cached=False)).sample(batch, [1, 2])
-    torch.testing.assert_close(cached.pose, reenc.pose, atol=1e-4, rtol=0)
-
-
 def test_lane_features_offset_heading_error_and_the_turn_ahead():
     from niva.data.features import lane_features
 
@@ -265,8 +256,10 @@ def test_lane_features_offset_heading_error_and_the_turn_ahead():
     assert float(other_way[0, 0, 0, 0]) == 0.0  # a lane running the other way is not the agent's
 
 
-def test_all_context_features_cached_equals_reencoding():
-    model = tiny_model(leader_features=True, lane_features=True, action_space="kinematic")
+@pytest.mark.parametrize("changes", [dict(leader_features=True),
+                                     dict(leader_features=True, lane_features=True, action_space="kinematic")])
+def test_context_features_cached_equals_reencoding(changes):
+    model = tiny_model(**changes)
     batch = batch_for(model, scenarios(2))
     opts = SamplerOptions(num_rollouts=2, num_steps=8, noise="fresh")
     cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
@@ -315,3 +308,27 @@ def test_safety_gap_option_never_closes_a_gap_below_the_minimum_more_than_the_fr
         return float(gap[keep].min()) if bool(keep.any()) else float("inf")
 
     assert worst_gap(held) >= min(worst_gap(free), 1.0) - 0.05
+
+
+def test_policy_takes_the_checkpoints_sampling_defaults_unless_overridden():
+    from niva.sim.niva_policy import NivaPolicy
+
+    model = tiny_model(action_space="kinematic")
+    model.cfg = model.cfg.replace(sample_noise="fresh", sample_temperature=0.5, sample_safety_gap=1.5)
+    p = NivaPolicy(model=model)
+    assert (p.options.noise, p.options.noise_scale, p.options.safety_gap) == ("fresh", 0.5, 1.5)
+    q = NivaPolicy(model=model, noise="fixed", noise_scale=1.0, safety_gap=0.0, constraints="true")
+    assert (q.options.noise, q.options.noise_scale, q.options.safety_gap, q.options.constraints) == ("fixed", 1.0, 0.0, True)
+    with pytest.raises(ValueError, match="true or false"):
+        NivaPolicy(model=model, constraints="maybe")
+
+
+def test_finetune_steps_run_after_the_schedule(tmp_path):
+    from model_fixtures import scenes, tiny_config
+    from niva.model.train import lr_factor, train
+
+    cfg = tiny_config(max_steps=3, finetune_steps=2, finetune_candidates=2, finetune_lr=1e-4, eval_every=1000,
+                      checkpoint_every=1000, action_space="kinematic")
+    res = train(cfg, train_cache=scenes(), out_dir=tmp_path, progress=False, tensorboard=False)
+    assert res.steps == 5
+    assert lr_factor(3, cfg, 3) == pytest.approx(1e-4 / cfg.lr) and lr_factor(2, cfg, 3) != lr_factor(3, cfg, 3)

@@ -65,22 +65,11 @@ def world_to_actions(poses: torch.Tensor, valid: torch.Tensor | None = None) -> 
     """Actions [..., T, 4] of a pose sequence [..., T, 4]; ``action[..., 0, :]`` is zero (no previous pose).
 
     Returns ``(actions, action_valid)``: an action is valid where both its poses are (``valid`` [..., T] bool,
-    default all valid); invalid actions are zero.
+    default all valid); invalid actions are zero. (The steps of a sequence to itself: ``recovery_actions``.)
     """
-    prev, cur = poses[..., :-1, :], poses[..., 1:, :]
-    h = prev[..., 3]
-    c, s = torch.cos(h), torch.sin(h)
-    ddx = cur[..., 0] - prev[..., 0]
-    ddy = cur[..., 1] - prev[..., 1]
-    step = torch.stack(
-        [c * ddx + s * ddy, -s * ddx + c * ddy, cur[..., 2] - prev[..., 2], wrap_angle(cur[..., 3] - h)], dim=-1
-    )
-    actions = torch.cat([torch.zeros_like(poses[..., :1, :]), step], dim=-2)
     if valid is None:
         valid = torch.ones(poses.shape[:-1], dtype=torch.bool, device=poses.device)
-    action_valid = torch.cat([torch.zeros_like(valid[..., :1]), valid[..., 1:] & valid[..., :-1]], dim=-1)
-    actions = torch.where(action_valid[..., None], actions, torch.zeros_like(actions))
-    return actions, action_valid
+    return recovery_actions(poses, valid, poses, valid)
 
 
 # ------------------------------------------------------------------------------------------ kinematic action space
