@@ -332,3 +332,17 @@ def test_finetune_steps_run_after_the_schedule(tmp_path):
     res = train(cfg, train_cache=scenes(), out_dir=tmp_path, progress=False, tensorboard=False)
     assert res.steps == 5
     assert lr_factor(3, cfg, 3) == pytest.approx(1e-4 / cfg.lr) and lr_factor(2, cfg, 3) != lr_factor(3, cfg, 3)
+
+
+def test_every_lever_study_config_is_a_valid_override_of_the_cpu_profile():
+    from pathlib import Path
+
+    import yaml
+
+    files = sorted((Path(__file__).resolve().parents[1] / "configs" / "levers").glob("*.yaml"))
+    assert len(files) >= 6
+    for f in files:
+        over = NivaConfig.from_yaml(f)  # unknown fields and bad values fail here
+        keys = yaml.safe_load(f.read_text())
+        cfg = NivaConfig.profile("cpu").replace(**{k: getattr(over, k) for k in keys})
+        assert cfg.max_steps > 0, f

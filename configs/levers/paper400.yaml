@@ -8,3 +8,8 @@ max_steps: 400
 warmup_steps: 40
 eval_every: 100
 checkpoint_every: 100
+# the CPU profile's later levers off (the profile as it was)
+leader_features: false
+lane_features: false
+finetune_steps: 0
+sample_safety_gap: 0.0

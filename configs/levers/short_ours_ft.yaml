@@ -8,3 +8,5 @@ eval_every: 300
 checkpoint_every: 300
 # + closed-loop fine-tuning (resumed from runs/short_ours at step 1,200 with finetune_steps changed)
 finetune_steps: 300
+leader_features: false
+lane_features: false

@@ -6,3 +6,7 @@ max_steps: 1200
 warmup_steps: 60
 eval_every: 300
 checkpoint_every: 300
+# the CPU profile's later levers off, as when this run was made (before they were in the profile)
+leader_features: false
+lane_features: false
+finetune_steps: 0
