@@ -37,6 +37,11 @@ def test_training_records_provenance_and_export_keeps_it(tmp_path):
     assert check_fits(target, data)["steps"] == 2  # the data it was trained on: accepted
     with pytest.raises(CheckpointMismatch, match="generator 1.4.0.*make train"):
         check_fits(target, _synth_dir(tmp_path / "other", version="1.4.0"))
+    womd = tmp_path / "womd"
+    (womd / "training").mkdir(parents=True)
+    (womd / "training" / "training.tfrecord-00000-of-00001").write_bytes(b"x")
+    with pytest.raises(CheckpointMismatch, match="not on WOMD.*make train WOMD="):
+        check_fits(target, womd)
     with pytest.raises(CheckpointMismatch, match="another 'cpu' config"):
         check_fits(target, data, profile="cpu")
 

@@ -110,6 +110,10 @@ def check_fits(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None
     recorded = prov.get("data")
     if data_dir is not None and recorded:
         current = data_fingerprint(data_dir)
+        if recorded.get("kind") == "synthetic" and current.get("kind") == "womd":
+            raise CheckpointMismatch(
+                f"{checkpoint}: trained on the synthetic data set, not on WOMD ({data_dir}); train one on WOMD "
+                f"(`make train WOMD={data_dir}` or `niva train --womd {data_dir}`) and pass CHECKPOINT=PATH")
         if current.get("kind") == recorded.get("kind") == "synthetic" and current["sha256"] != recorded["sha256"]:
             raise CheckpointMismatch(
                 f"{checkpoint}: trained on synthetic data {recorded['sha256']} (generator "
