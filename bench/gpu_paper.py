@@ -27,7 +27,9 @@ import torch  # noqa: E402
 
 from niva.atomic import atomic_write_text  # noqa: E402
 
-OURS = dict(action_space="kinematic", intention_prior="conditional", sample_noise="fresh")
+# this project's levers, as in the CPU profile (niva.model.config.CPU_PROFILE); --paper-choices leaves them off
+OURS = dict(action_space="kinematic", intention_prior="conditional", leader_features=True, lane_features=True,
+            sample_noise="fresh", sample_safety_gap=2.0, finetune_steps=300, finetune_candidates=8)
 
 
 def main() -> int:
@@ -57,6 +59,7 @@ def main() -> int:
     if not args.paper_choices:
         cfg = cfg.replace(**OURS)
     cfg = cfg.replace(max_steps=args.steps, batch_size=args.batch_size, eval_every=max(1, args.steps // 4),
+                      finetune_steps=min(cfg.finetune_steps, max(0, args.steps // 10)),
                       checkpoint_every=max(1, args.steps // 4), num_workers=2)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -71,7 +74,8 @@ def main() -> int:
     n = min(args.max_scenarios, len(val))
     sampler = ClosedLoopSampler(model, SamplerOptions(num_rollouts=args.rollouts, noise=cfg.sample_noise,
                                                       noise_scale=cfg.sample_temperature,
-                                                      constraints=cfg.sample_constraints))
+                                                      constraints=cfg.sample_constraints,
+                                                      safety_gap=cfg.sample_safety_gap))
     arrays, rollouts, ms = [], {}, []
     for i in range(n):
         arr = val[i]
