@@ -26,7 +26,7 @@ import dataclasses
 import torch
 
 from niva.data.features import NivaBatch
-from niva.model.actions import actions_to_world, is_kinematic, kinematic_action, max_curvature, world_to_actions
+from niva.model.actions import actions_to_world, world_to_actions
 
 HEADING_WEIGHT = 2.0  # m per rad: how a candidate's heading error counts against its position error
 
@@ -49,22 +49,14 @@ def guided_rollout(model, batch: NivaBatch, candidates: int, generator: torch.Ge
         last = batch.pose[:, :, Th - 1]
         hist_actions, _ = world_to_actions(batch.pose[:, :, Th - 2 : Th], batch.valid[:, :, Th - 2 : Th])
         last_dx = hist_actions[:, :, 1, 0]
-        kin_types = is_kinematic(batch.agent_type)
-        kin = model.kinematic_mask(batch.agent_type)
-        curvature = max_curvature(batch.agent_type)
-        scale = model.observation_scale(batch.agent_type)
+        constrain = constraints or model.kinematic_space  # as the sampler decodes its steps
         out = [batch.pose[:, :, :Th]]
         for t in range(Th, T):
             mean, L = model.emission.marginal(pred.mu, pred.var)  # [B,N,4], [B,N,4,4]
             nu = torch.randn((candidates, *mean.shape), generator=generator, device=mean.device)
             nu[0] = 0.0  # the mean is always a candidate
-            o = (mean[None] + (L[None] @ nu[..., None])[..., 0]) * scale  # [K,B,N,4] physical observation
-            if model.kinematic_space:
-                action = kinematic_action(o, last_dx[None], kin[None], curvature[None])
-            elif constraints:
-                action = kinematic_action(o, torch.zeros_like(o[..., 0]), kin_types[None], curvature[None])
-            else:
-                action = o
+            o = mean[None] + (L[None] @ nu[..., None])[..., 0]  # [K,B,N,4] normalised observations
+            action = model.decode_action(o, batch.agent_type, last_dx, constrain=constrain)
             cand = actions_to_world(last[None].expand_as(action), action)  # [K,B,N,4]
             logged, ok = batch.pose[:, :, t], batch.valid[:, :, t]
             dh = torch.remainder(cand[..., 3] - logged[None, ..., 3] + torch.pi, 2 * torch.pi) - torch.pi

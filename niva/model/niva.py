@@ -11,7 +11,7 @@ D = ``cfg.d_model`` (also the latent width S), O = 4 (action dim), K intentions,
                                    n_map=None, n_agent=None)  # history -> prediction of step 11
     # pred.mu, pred.var: [B,N,D] closed-loop latent N(mu, diag var) of the NEXT step; pred.mu_hat/var_hat: open loop
     o = model.emission.sample(pred.mu, pred.var, nu)    # [B,N,4] normalised action; nu ~ N(0, I) [B,N,4]
-    action = model.denormalise_action(o)                # m / rad in the agent frame
+    action = model.decode_action(o, batch.agent_type, prev_dx)   # m / rad in the agent frame (kinematic: + last dx)
     pose = actions_to_world(prev_pose, action)          # niva.model.actions: THE action<->world transform
     pred, cache = model.step(cache, pose, valid)        # one new token per agent, KV cache; -> next prediction
     # posterior update when an observation is given: model.emission.posterior(pred.mu, pred.var, o) -> (m, P)
@@ -49,7 +49,8 @@ from torch.utils.checkpoint import checkpoint
 
 from niva.data.features import (AGENT_FEATURE_DIM, CONTEXT_FEATURE_DIM, LANE_FEATURE_DIM, NUM_MAP_TOKEN_TYPES,
                                 NivaBatch, agent_token_features, context_features, lane_features, lane_mask)
-from niva.model.actions import is_kinematic, kinematic_observation, recovery_actions, world_to_actions, wrap_angle
+from niva.model.actions import (is_kinematic, kinematic_action, kinematic_observation, max_curvature, recovery_actions,
+                                world_to_actions, wrap_angle)
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
 from niva.model.neighbours import MapCandidates, build_candidates, nearest_with_candidates
@@ -491,6 +492,33 @@ class Niva(nn.Module):
         kin_scale = scale.clone()
         kin_scale[..., 0] = self.cfg.kinematic_dv_scale
         return torch.where(self.kinematic_mask(agent_type)[..., None], kin_scale, scale)
+
+    def decode_action(self, o: torch.Tensor, agent_type: torch.Tensor, prev_dx: torch.Tensor | None = None,
+                      constrain: bool = True) -> torch.Tensor:
+        """One step's normalised observation ``o`` [..., B, N, 4] -> its physical action (m, rad, agent frame):
+        the kinematic space adds the agent's last longitudinal step ``prev_dx`` [B, N] to the emitted dv. With
+        ``constrain``, vehicles' / cyclists' steps are projected onto the motion constraints (no slip, curvature
+        bound, no reversing beyond jitter: ``niva.model.actions.kinematic_action``); the sampler and the guided
+        rollouts of fine-tuning decode through here, conditioned (observed) steps without ``constrain``."""
+        phys = o * self.observation_scale(agent_type)
+        if self.kinematic_space:
+            if constrain:
+                return kinematic_action(phys, prev_dx, self.kinematic_mask(agent_type), max_curvature(agent_type))
+            return torch.cat([torch.where(self.kinematic_mask(agent_type), phys[..., 0] + prev_dx, phys[..., 0])[..., None],
+                              phys[..., 1:]], dim=-1)
+        if constrain:
+            return kinematic_action(phys, torch.zeros_like(phys[..., 0]), is_kinematic(agent_type),
+                                    max_curvature(agent_type))
+        return phys
+
+    def encode_action(self, action: torch.Tensor, agent_type: torch.Tensor,
+                      prev_dx: torch.Tensor | None = None) -> torch.Tensor:
+        """The inverse of ``decode_action`` without constraints: one step's physical action [B, N, 4] -> its
+        normalised observation (for the posterior update of an observed step)."""
+        if self.kinematic_space:
+            dv = torch.where(self.kinematic_mask(agent_type), action[..., 0] - prev_dx, action[..., 0])
+            action = torch.cat([dv[..., None], action[..., 1:]], dim=-1)
+        return action / self.observation_scale(agent_type)
 
     def log_jacobian(self, agent_type: torch.Tensor | None = None) -> torch.Tensor:
         """``log |d o / d action|``: add to a normalised log-density to get it in physical units (m, rad); per

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from niva.data.features import NivaBatch, nearest_leader, take_agents
-from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, kinematic_action, max_curvature, world_to_actions
+from niva.model.actions import actions_to_world, cap_to_gap, world_to_actions
 
 NoiseMode = Literal["fixed", "fresh"]
 
@@ -207,7 +207,6 @@ class SamplerState:
     conditioning: Conditioning | None
     history_len: int
     last_dx: torch.Tensor | None = None  # [B*R, N] the last longitudinal step (kinematic action space)
-    kinematic: torch.Tensor | None = None  # [B*R, N] agents moved by the kinematic action space
     agent_order: torch.Tensor | None = None  # [B*R, N'] the batch's agents in the network rows (None: all N)
     full_pose: torch.Tensor | None = None  # [B*R, N, 4] every agent's pose at the current step (non-simulated stay)
     full_draws: Draws | None = None  # the draws for all N agents (what a SampleResult reports)
@@ -333,17 +332,14 @@ class ClosedLoopSampler:
         pred = _cat_preds(preds)
         if conditioning is not None:
             conditioning = Conditioning(_repeat_rows(conditioning.pose.to(dev), R), _repeat_rows(conditioning.mask.to(dev), R))
-        last_dx = kinematic = None
+        last_dx = None
         if model.kinematic_space:
             last_action, _ = world_to_actions(rep.pose[:, :, Th - 2 : Th], rep.valid[:, :, Th - 2 : Th])
             last_dx = last_action[:, :, 1, 0]  # 0 for an agent first seen at "now": it starts from standstill
-            kinematic = model.kinematic_mask(rep.agent_type)
-        elif opt.constraints:
-            kinematic = is_kinematic(rep.agent_type)
         return SamplerState(
             batch=rep, ctx=ctx, sig_state=_repeat_rows(sig_state, R), sig_ok=_repeat_rows(sig_ok, R), draws=draws,
             pred=pred, caches=caches, chunks=chunks, last_pose=rep.pose[:, :, Th - 1], simulated=simulated, k=0, B=B, R=R,
-            conditioning=conditioning, history_len=Th, last_dx=last_dx, kinematic=kinematic,
+            conditioning=conditioning, history_len=Th, last_dx=last_dx,
             agent_order=None if order is None else _repeat_rows(order, R), full_pose=full_pose, full_draws=full_draws,
             full_simulated=_repeat_rows(full_sim, R),
         )
@@ -371,19 +367,11 @@ class ClosedLoopSampler:
         nu = state.draws.noise[:, :, k] if opt.noise == "fresh" else state.draws.noise
         nu = nu.reshape(BR, N, -1)
         o = model.emission.sample(pred.mu, pred.var, nu)  # normalised observation [BR, N, O]
-        kin = state.kinematic
-        if kin is None:
-            action = model.denormalise_action(o)
-        elif state.last_dx is None:  # displacement space, steps projected onto the motion constraints
-            action = kinematic_action(model.denormalise_action(o), torch.zeros_like(o[..., 0]), kin,
-                                      max_curvature(state.batch.agent_type))
-            kin = None  # (an observed step below is taken as the paper's displacement)
-        else:  # kinematic space: o holds dv for vehicles/cyclists; integrate it with the motion constraints
-            scale = model.observation_scale(state.batch.agent_type)
-            curvature = max_curvature(state.batch.agent_type)
-            action = kinematic_action(o * scale, state.last_dx, kin, curvature)
-            if opt.safety_gap > 0:
-                action = self._keep_gap(state, action, kin)
+        types = state.batch.agent_type
+        # the kinematic space always has the motion constraints; the paper's displacements only on request
+        action = model.decode_action(o, types, state.last_dx, constrain=model.kinematic_space or opt.constraints)
+        if model.kinematic_space and opt.safety_gap > 0:
+            action = self._keep_gap(state, action)
         if state.conditioning is not None and bool(state.conditioning.mask[:, :, k].any()):
             obs_pose = state.conditioning.pose[:, :, k]
             obs_action, _ = world_to_actions(torch.stack([state.last_pose, obs_pose], dim=2))
@@ -391,19 +379,10 @@ class ClosedLoopSampler:
             if opt.exact_observations:
                 action_obs = obs_action
             else:
-                if kin is None:
-                    o_obs = model.normalise_action(obs_action)
-                else:
-                    o_obs = obs_action.clone()
-                    o_obs[..., 0] = torch.where(kin, obs_action[..., 0] - state.last_dx, obs_action[..., 0])
-                    o_obs = o_obs / scale
+                o_obs = model.encode_action(obs_action, types, state.last_dx)
                 m, _ = model.emission.posterior(pred.mu, pred.var, o_obs)  # p(s | o), closed form (Cholesky)
-                o_post = model.emission.mean(m).float()
-                if kin is None:
-                    action_obs = model.denormalise_action(o_post)
-                else:  # the posterior mean as it is (no motion constraint on an observed step)
-                    action_obs = o_post * scale
-                    action_obs[..., 0] = torch.where(kin, action_obs[..., 0] + state.last_dx, action_obs[..., 0])
+                # the posterior mean as it is (no motion constraint on an observed step)
+                action_obs = model.decode_action(model.emission.mean(m).float(), types, state.last_dx, constrain=False)
             action = torch.where(state.conditioning.mask[:, :, k, None], action_obs, action)
         pose = actions_to_world(state.last_pose, action)
         pose = torch.where(state.simulated[..., None], pose, state.last_pose)
@@ -438,11 +417,12 @@ class ClosedLoopSampler:
                                     full_pose=full_pose, last_dx=last_dx)
         return full_pose.reshape(B, R, -1, 4), state
 
-    def _keep_gap(self, state: SamplerState, action: torch.Tensor, kin: torch.Tensor) -> torch.Tensor:
+    def _keep_gap(self, state: SamplerState, action: torch.Tensor) -> torch.Tensor:
         """Cap kinematic agents' longitudinal steps so the bumper gap to their leader stays >= ``safety_gap``."""
         has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size)
         has, gap, j = has[:, 0], gap[:, 0], j[:, 0]  # [BR, N]
-        return cap_to_gap(action, gap, state.last_dx.gather(1, j), has & kin & state.simulated, self.options.safety_gap)
+        apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
+        return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, self.options.safety_gap)
 
     def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> None:
         """Overwrite signal rows t.. (held until the next update) with the harness's states [B, L] of step t."""
