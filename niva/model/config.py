@@ -17,6 +17,11 @@ from typing import Any
 import yaml
 
 
+# The sampling defaults a checkpoint carries: read at sampling time only, so they never change the trained function
+# (a resume may change them; the config fingerprint leaves them out).
+SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap"})
+
+
 @dataclass(frozen=True)
 class NivaConfig:
     # ---------------------------------------------------------------- scenario geometry (WOMD, 10 Hz)

@@ -20,13 +20,12 @@ from typing import Any
 import torch
 
 from niva.atomic import atomic_write_text, atomic_write_with
-from niva.model.config import NivaConfig
+from niva.model.config import SAMPLING_FIELDS, NivaConfig
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "niva_cpu.pt"
 # Fields that change how a run is executed or logged, never the trained function.
 RUN_ONLY_FIELDS = frozenset({"checkpoint_every", "eval_every", "eval_scenarios", "log_every", "num_workers",
-                             "n_map", "n_agent", "sample_noise", "sample_temperature",
-                             "sample_constraints", "sample_safety_gap"})
+                             "n_map", "n_agent"}) | SAMPLING_FIELDS
 RETRAIN = "retrain it with `make train` (about {minutes} min on 2 cores) or pass --checkpoint PATH"
 
 
@@ -84,11 +83,6 @@ def export(checkpoint: str | os.PathLike, target: str | os.PathLike) -> Path:
 def provenance_path(checkpoint: str | os.PathLike) -> Path:
     p = Path(checkpoint)
     return p.with_name(p.stem + ".provenance.json")
-
-
-def read_provenance(checkpoint: str | os.PathLike) -> dict[str, Any]:
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    return dict(state.get("provenance") or {})
 
 
 def check_fits(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None = None,

@@ -29,14 +29,14 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from niva.atomic import atomic_write_text, atomic_write_with
 from niva.data.features import FeatureDataset, NivaBatch, collate
-from niva.model.config import NivaConfig
+from niva.model.config import SAMPLING_FIELDS, NivaConfig
+from niva.model.finetune import finetune_loss
 from niva.model.niva import Niva
 
 DEFAULT_CPU_CHECKPOINT = Path("checkpoints/niva_cpu/last.pt")
 # Fields a resumed run may change (e.g. train longer); anything else must match the checkpoint.
 RESUMABLE_CHANGES = frozenset({"max_steps", "epochs", "eval_every", "checkpoint_every", "log_every", "eval_scenarios",
-                               "num_workers", "finetune_steps", "sample_noise", "sample_temperature",
-                               "sample_constraints", "sample_safety_gap"})
+                               "num_workers", "finetune_steps"}) | SAMPLING_FIELDS
 LOG_KEYS = ("loss", "nll", "nll_open", "nll_future", "kl_z", "kl_b")
 
 
@@ -420,8 +420,6 @@ def train(
                 mem.begin()
                 with _autocast(dev, cfg.amp):
                     if step >= pretrain_steps:  # closed-loop fine-tuning (niva.model.finetune)
-                        from niva.model.finetune import finetune_loss
-
                         loss, logs = finetune_loss(model, batch, cfg.finetune_candidates, train_model=train_model,
                                                    constraints=True, target=cfg.finetune_target)
                     else:
