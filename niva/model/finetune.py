@@ -26,7 +26,7 @@ import dataclasses
 import torch
 
 from niva.data.features import NivaBatch
-from niva.model.actions import actions_to_world, world_to_actions
+from niva.model.actions import actions_to_world, world_to_actions, wrap_angle
 
 HEADING_WEIGHT = 2.0  # m per rad: how a candidate's heading error counts against its position error
 
@@ -59,7 +59,7 @@ def guided_rollout(model, batch: NivaBatch, candidates: int, generator: torch.Ge
             action = model.decode_action(o, batch.agent_type, last_dx, constrain=constrain)
             cand = actions_to_world(last[None].expand_as(action), action)  # [K,B,N,4]
             logged, ok = batch.pose[:, :, t], batch.valid[:, :, t]
-            dh = torch.remainder(cand[..., 3] - logged[None, ..., 3] + torch.pi, 2 * torch.pi) - torch.pi
+            dh = wrap_angle(cand[..., 3] - logged[None, ..., 3])
             err = (cand[..., :2] - logged[None, ..., :2]).norm(dim=-1) + HEADING_WEIGHT * dh.abs()
             pick = torch.where(ok, err.argmin(0), torch.zeros_like(ok, dtype=torch.long))  # [B,N]
             idx = pick[None, ..., None].expand(1, *pick.shape, 4)
