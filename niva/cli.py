@@ -4,13 +4,20 @@ Each sub-command lives in its own module under ``niva.jobs`` and exposes two fun
 ``add_arguments(parser: argparse.ArgumentParser) -> None`` and ``run(args: argparse.Namespace) -> int``.
 Modules are imported only when their command runs, so ``niva --help`` stays fast and a heavy import
 (TensorFlow, PyTorch) is paid only by the commands that need it.
+
+Errors follow one convention (:mod:`niva.errors`): a known error (a :class:`~niva.errors.NivaError`, a missing file)
+prints one line ``niva COMMAND: error: ...`` naming the file / scenario / field and what to do, and exits 2;
+``--debug`` (anywhere on the line, or ``NIVA_DEBUG=1``) shows the traceback instead. Ctrl-C exits 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+from niva.errors import USER_ERROR_EXIT, NivaError, one_line
 
 # name -> (module under niva.jobs, one-line help). The one registry of commands.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -35,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="niva",
         description="NIVA-Sim: closed-loop probabilistic traffic simulation and the WOSAC benchmark harness.",
+        epilog="Add --debug to any command to see the traceback of an error instead of its one-line message.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in COMMANDS.items():
@@ -51,8 +59,20 @@ def _command_parser(name: str) -> argparse.ArgumentParser:
     return parser
 
 
+def _skip_hint(exc: BaseException, parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
+    """The one place that suggests --skip-corrupt: for a corrupt record, in a command that has it, not given."""
+    from niva.data.tfrecord import CorruptRecordError  # only now: `niva --help` imports no data code
+
+    if (isinstance(exc, CorruptRecordError) and "--skip-corrupt" in parser._option_string_actions
+            and not getattr(args, "skip_corrupt", False)):
+        return " (rerun with --skip-corrupt to skip it)"
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get("NIVA_DEBUG", "") not in ("", "0")
+    argv = [a for a in argv if a != "--debug"]
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         parser = build_parser()
         if argv and argv[0] not in ("-h", "--help"):
@@ -61,7 +81,19 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     parser = _command_parser(argv[0])
     args = parser.parse_args(argv[1:])
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except (NivaError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        if debug:
+            raise
+        print(f"niva {argv[0]}: error: {one_line(exc)}{_skip_hint(exc, parser, args)} (--debug for the traceback)",
+              file=sys.stderr)
+        return USER_ERROR_EXIT
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"niva {argv[0]}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

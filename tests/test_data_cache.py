@@ -115,7 +115,9 @@ def test_corrupt_source_stops_or_is_skipped(src, tmp_path):
         preprocess(expand_paths(src), tmp_path / "c", progress=False)
     assert not (tmp_path / "c" / "training.tfrecord-00000-of-00002.nsc").exists()  # atomic: nothing half-written
     manifest = preprocess(expand_paths(src), tmp_path / "c", skip_corrupt=True, progress=False)
-    assert manifest["num_scenarios"] == 2 and manifest["num_skipped_records"] == 1
+    assert manifest["num_scenarios"] == 2 and manifest["num_skipped_records"] == 0  # a truncated tail: no record
+    assert manifest["num_damaged_regions"] == 1 and manifest["num_bytes_lost"] == 12 + 4 + len(
+        minimal_scenario("s1", num_tracks=3).SerializeToString()) - 7  # all that is left of record 1
     assert "record 1" in manifest["shards"][0]["skipped"][0]
 
 
@@ -144,10 +146,10 @@ def test_cli_with_workers_and_resume(src, tmp_path, capsys):
     assert "3 scenarios in 2 shards (0 already complete" in capsys.readouterr().out
     assert main(args) == 0
     assert "(2 already complete" in capsys.readouterr().out
-    assert main(["preprocess", "--data", str(tmp_path / "none*"), "--out", str(out)]) == 1
+    assert main(["preprocess", "--data", str(tmp_path / "none*"), "--out", str(out)]) == 2
     assert "no files match" in capsys.readouterr().err
     bad = src / "training.tfrecord-00000-of-00002"
     os.truncate(bad, os.path.getsize(bad) - 7)  # the error crosses back from the worker process intact
-    assert main(args[:4] + [str(tmp_path / "fresh")] + args[5:]) == 1  # fresh --out: both shards go to workers
+    assert main(args[:4] + [str(tmp_path / "fresh")] + args[5:]) == 2  # fresh --out: both shards go to workers
     err = capsys.readouterr().err
     assert f"{bad}: record 1: truncated" in err and "--skip-corrupt" in err

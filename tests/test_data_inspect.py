@@ -45,15 +45,19 @@ def test_human_table(tmp_path, capsys):
 def test_corrupt_file_exit_status_and_skip(tmp_path, capsys):
     path = write_shard(tmp_path / "c.tfrecord", [minimal_scenario("a"), minimal_scenario("b")])
     os.truncate(path, os.path.getsize(path) - 3)
-    assert main(["inspect", "--json", str(path)]) == 1
+    assert main(["inspect", "--json", str(path)]) == 2  # the CLI's exit status for a known error
     captured = capsys.readouterr()
     assert [json.loads(x)["scenario_id"] for x in captured.out.splitlines()] == ["a"]
-    assert f"{path}: record 1" in captured.err and "--skip-corrupt" in captured.err
+    assert f"{path}: record 1" in captured.err and "rerun with --skip-corrupt" in captured.err
+    assert len(captured.err.splitlines()) == 1 and "Traceback" not in captured.err
     assert main(["inspect", "--skip-corrupt", str(path)]) == 0
     captured = capsys.readouterr()
-    assert "-- 1 scenario" in captured.out and "skipped 1" in captured.err
+    lost = os.path.getsize(path) - len(minimal_scenario("a").SerializeToString()) - 16  # all of record 1 left
+    assert "-- 1 scenario" in captured.out
+    assert f"niva inspect: lost {lost} bytes in 1 damaged region(s)" in captured.err
 
 
 def test_missing_path(tmp_path, capsys):
-    assert main(["inspect", str(tmp_path / "nope.tfrecord")]) == 1
-    assert "no such file" in capsys.readouterr().err
+    assert main(["inspect", str(tmp_path / "nope.tfrecord")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("niva inspect: error: no such file") and "--skip-corrupt" not in err

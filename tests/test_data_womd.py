@@ -67,8 +67,9 @@ def test_bad_crc_names_file_and_record(tmp_path):
     assert seen == ["a"] and info.value.record_index == 1 and str(path) in str(info.value)
     assert "checksum" in info.value.reason
     skipped = []
-    assert [s.scenario_id for s in read_scenarios(path, skip_corrupt=True, on_skip=skipped.append)] == ["a"]
-    assert len(skipped) == 1 and skipped[0].record_index == 1
+    # a payload checksum error leaves the framing intact: only that record is skipped
+    assert [s.scenario_id for s in read_scenarios(path, skip_corrupt=True, on_skip=skipped.append)] == ["a", "c"]
+    assert len(skipped) == 1 and skipped[0].record_index == 1 and skipped[0].bytes_lost is None
 
 
 def test_truncated_file(tmp_path):

@@ -150,3 +150,40 @@ def test_engine_both_reuses_the_official_scores_and_reports_parity(scored):
     parity = result.parity
     assert parity["reference"] == "official" and parity["n_scenarios_compared"] == len(fast_ids) >= 1
     assert parity["max_abs_diff"]["metametric"]["max_abs_diff"] < 1e-3
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc to find the processes")
+def test_killed_evaluate_leaves_no_scoring_worker_behind(scored, tmp_path):
+    """``kill -9`` of ``niva evaluate --engine official``: its TensorFlow worker and the resource tracker go too
+    (they used to stay alive under PID 1, idle, ~0.9 GB each, forever)."""
+    from test_procs import _children, _kill_and_check
+
+    from niva.sim.runner import rollouts_dir
+
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"}
+    proc = subprocess.Popen(_evaluate_cmd(rollouts_dir(scored["out"]), scored["shard"], tmp_path / "eval"), cwd=REPO,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def worker_loaded() -> set[int]:  # the spawned scorer, once TensorFlow is in (its initializer has run)
+        out = set()
+        for pid in _children(proc.pid):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+                rss_kb = next(int(line.split()[1]) for line in Path(f"/proc/{pid}/status").read_text().splitlines()
+                              if line.startswith("VmRSS:"))
+            except (OSError, StopIteration):
+                continue
+            if b"spawn_main" in cmd and rss_kb > 300_000:
+                out.add(pid)
+        return out
+
+    try:
+        deadline = time.time() + 120
+        while not worker_loaded():
+            assert proc.poll() is None and time.time() < deadline, "the scoring worker never loaded TensorFlow"
+            time.sleep(0.1)
+        _kill_and_check(proc, worker_loaded())
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -37,6 +37,7 @@ from niva.data.cache_file import (  # noqa: F401  (re-exported: one import site 
     unflatten,
 )
 from niva.atomic import atomic_write_text
+from niva.procs import watch_parent
 from niva.data.scenario import ScenarioArrays
 
 
@@ -162,7 +163,9 @@ def preprocess(
         if workers <= 1 or len(jobs) <= 1:
             results = map(_build_shard_star, jobs)
         else:
-            pool = multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)))
+            # watch_parent: a killed preprocess must not leave its workers running (niva.procs)
+            pool = multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)), initializer=watch_parent,
+                                                             initargs=(os.getpid(),))
             results = pool.imap_unordered(_build_shard_star, jobs)
         for entry in results:
             entries[entry["cache_file"]] = entry
@@ -183,7 +186,9 @@ def preprocess(
         "map_spacing": float(map_spacing),
         "num_shards": len(ordered),
         "num_scenarios": sum(e["num_scenarios"] for e in ordered),
-        "num_skipped_records": sum(len(e["skipped"]) for e in ordered),
+        "num_skipped_records": sum(len(e["skipped"]) - e["damaged_regions"] for e in ordered),
+        "num_damaged_regions": sum(e["damaged_regions"] for e in ordered),
+        "num_bytes_lost": sum(e["bytes_lost"] for e in ordered),
         "num_reused_shards": sum(e["reused"] for e in ordered),
         "seconds": round(time.time() - started, 3),
         "shards": [{k: v for k, v in e.items() if k != "reused"} for e in ordered],

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from niva.data.scenario import ScenarioArrays
+from niva.errors import NivaError
 
 CACHE_FORMAT = "niva-scenario-cache"
 CACHE_VERSION = 1
@@ -38,7 +39,7 @@ _FOOTER = struct.Struct("<QQQ8s")
 _ALIGN = 8
 
 
-class CacheError(RuntimeError):
+class CacheError(RuntimeError, NivaError):
     """The cache directory or one of its files is missing, foreign, stale or corrupt."""
 
 
@@ -268,12 +269,39 @@ def cache_name(source: str | os.PathLike) -> str:
 
 
 def is_complete(cache_file: Path, source: dict[str, Any], map_spacing: float) -> bool:
-    """True when ``cache_file`` exists and was built by this format from this exact source and spacing."""
+    """True when ``cache_file`` exists, is whole, and was built by this format from this exact source and spacing.
+
+    Whole: the footer, the header and the scenario index must fill the file's tail exactly as the writer left them
+    (a file cut short, or with bytes appended, fails). A damaged file is not reused: a warning names it
+    ("X.nsc is damaged (N bytes, ...): rebuilding it") and the caller builds it again.
+    """
+    import logging
+
+    cache_file = Path(cache_file)
     if not cache_file.is_file():
         return False
+    size = cache_file.stat().st_size
     try:
         header = read_header(cache_file)
-    except (CacheError, ValueError, OSError):
+        with open(cache_file, "rb") as f:
+            magic = f.read(len(MAGIC))
+            f.seek(size - _FOOTER.size)
+            index_offset, header_offset, header_len, _ = _FOOTER.unpack(f.read(_FOOTER.size))
+        expected = header_offset + header_len + _FOOTER.size
+        index_end = index_offset + 8 * 3 * len(header.get("fields", FIELDS)) * int(header.get("num_scenarios", -1))
+        if magic != MAGIC:
+            reason = f"{size} bytes, no cache magic at its start"
+        elif expected != size:
+            reason = f"{size} bytes, expected {expected}"
+        elif index_end != header_offset:
+            reason = f"{size} bytes, its scenario index does not end where its header starts"
+        else:
+            reason = None
+    except (CacheError, ValueError, OSError, struct.error) as exc:
+        reason = f"{size} bytes, " + ("no footer: cut short?" if "bad footer" in str(exc) or "too small" in str(exc)
+                                      else f"unreadable header: {type(exc).__name__}")
+    if reason is not None:
+        logging.getLogger(__name__).warning("%s is damaged (%s): rebuilding it", cache_file, reason)
         return False
     src = header.get("source", {})
     return (
@@ -287,29 +315,23 @@ def is_complete(cache_file: Path, source: dict[str, Any], map_spacing: float) ->
 
 def build_shard(source_path: str, out_dir: str, map_spacing: float, skip_corrupt: bool) -> dict[str, Any]:
     """Convert one source shard into its cache file (worker entry point). Returns the shard's manifest entry."""
-    from niva.data.scenario import ScenarioFormatError, resample_polylines, scenario_from_proto
-    from niva.data.womd import iter_indexed_scenarios
+    from niva.data.scenario import resample_polylines
+    from niva.data.tfrecord import SkipTally
+    from niva.data.womd import iter_scenario_arrays
 
     source = source_info(source_path)
     target = Path(out_dir) / cache_name(source_path)
     if is_complete(target, source, map_spacing):
         header = read_header(target)
         return _entry(target, header, reused=True)
-    skipped: list[str] = []
+    skipped = SkipTally()
     header = {"source": source, "map_spacing": map_spacing}
     with ShardWriter(target, header) as writer:
-        scenarios = iter_indexed_scenarios(source_path, skip_corrupt, on_skip=lambda e: skipped.append(str(e)))
-        for index, proto in scenarios:
-            try:
-                arrays = scenario_from_proto(proto)
-            except ScenarioFormatError as exc:
-                message = f"{source_path}: record {index}: {exc}"
-                if not skip_corrupt:
-                    raise CacheError(message) from exc
-                skipped.append(message)
-                continue
+        for _, arrays in iter_scenario_arrays(source_path, skip_corrupt, skipped):
             writer.add(arrays.replace(map=resample_polylines(arrays.map, map_spacing)))
-        writer.header["skipped"] = skipped
+        writer.header["skipped"] = skipped.messages
+        if skipped.regions:  # only then, so the cache of an intact shard is unchanged
+            writer.header["lost"] = {"regions": skipped.regions, "bytes": skipped.bytes_lost}
     return _entry(target, read_header(target), reused=False)
 
 
@@ -318,7 +340,9 @@ def _entry(target: Path, header: dict[str, Any], reused: bool) -> dict[str, Any]
         "cache_file": target.name,
         "source": header["source"],
         "num_scenarios": header["num_scenarios"],
-        "skipped": header.get("skipped", []),
+        "skipped": header.get("skipped", []),  # one message per skipped record or damaged region
+        "damaged_regions": header.get("lost", {}).get("regions", 0),
+        "bytes_lost": header.get("lost", {}).get("bytes", 0),
         "reused": reused,
     }
 

@@ -17,13 +17,16 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
+from niva.errors import NivaError
 
 # The official submission config hard-codes the current step (submission_specs.SubmissionConfig.current_time_index);
 # the sim-agent mask must use the same index as `submission_specs.is_valid_sim_agent`, not the proto's field.
 SIM_AGENT_CURRENT_INDEX = 10
+# Steps a WOMD scenario has: 91 (training / validation: 1.1 s history, now, 8 s future) or 11 (test: history only).
+WOMD_NUM_STEPS = (91, 11)
 
 
-class ScenarioFormatError(ValueError):
+class ScenarioFormatError(ValueError, NivaError):
     """A Scenario proto is internally inconsistent (e.g. tracks of different lengths)."""
 
     def __init__(self, scenario_id: str, field: str, reason: str):
@@ -395,6 +398,30 @@ def scenario_from_proto(scenario) -> ScenarioArrays:
         signals=_signals_from_proto(scenario, num_steps),
         num_dynamic_map_states=len(scenario.dynamic_map_states),
     )
+
+
+def validate_scenario(arrays: ScenarioArrays, require_sim_agents: bool = False) -> None:
+    """Raise :class:`ScenarioFormatError` unless ``arrays`` is a WOMD scenario the jobs can use.
+
+    :func:`scenario_from_proto` checks that the proto is consistent; this adds what WOMD guarantees and every job
+    relies on (an empty or foreign record parses as a Scenario with none of it): a scenario id, 91 or 11 steps,
+    ``current_time_index`` 10, at least one track and, with ``require_sim_agents`` (rollouts), at least one track
+    valid at step 10 to simulate.
+    """
+    sid = arrays.scenario_id
+    if not sid:
+        raise ScenarioFormatError(sid, "scenario_id", "empty (an empty record, or not a WOMD Scenario)")
+    if arrays.num_steps not in WOMD_NUM_STEPS:
+        raise ScenarioFormatError(sid, "timestamps_seconds", f"{arrays.num_steps} steps, expected 91 "
+                                  f"(training / validation) or 11 (testing)")
+    if arrays.current_time_index != SIM_AGENT_CURRENT_INDEX:
+        raise ScenarioFormatError(sid, "current_time_index", f"{arrays.current_time_index}, expected "
+                                  f"{SIM_AGENT_CURRENT_INDEX}")
+    if arrays.tracks.num_tracks == 0:
+        raise ScenarioFormatError(sid, "tracks", "no tracks")
+    if require_sim_agents and not arrays.is_sim_agent.any():
+        raise ScenarioFormatError(sid, f"tracks[*].states[{SIM_AGENT_CURRENT_INDEX}].valid",
+                                  f"no track is valid at step {SIM_AGENT_CURRENT_INDEX}: no agent to simulate")
 
 
 # --------------------------------------------------------------------------------------------------- resampling

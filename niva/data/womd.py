@@ -2,7 +2,8 @@
 
 WOMD's "scenario" format is TFRecord files of serialised ``scenario_pb2.Scenario`` protos, laid out as
 ``DIR/{training,validation,testing}/<split>.tfrecord-NNNNN-of-NNNNN``. Reading streams one record at a time
-through :mod:`niva.data.tfrecord` (plain or GZIP) and parses with protobuf alone (no TensorFlow).
+through :mod:`niva.data.tfrecord` (plain or GZIP) and parses with protobuf alone (no TensorFlow). Corrupt data
+is one rule for every job: raise naming file and record index, or with ``skip_corrupt`` log, count and read on.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from pathlib import Path
 from google.protobuf.message import DecodeError
 from waymo_open_dataset.protos import scenario_pb2
 
-from niva.data.tfrecord import CorruptRecordError, iter_records
+from niva.data.scenario import ScenarioArrays, ScenarioFormatError, scenario_from_proto, validate_scenario
+from niva.data.tfrecord import CorruptRecordError, iter_indexed_records
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +29,10 @@ _GLOB_CHARS = set("*?[")
 
 class ScenarioParseError(CorruptRecordError):
     """A record's checksums are fine but its payload is not a ``Scenario`` proto."""
+
+
+class InvalidScenarioError(CorruptRecordError):
+    """A record parses as a ``Scenario`` but is not one the jobs can use (its message names the field)."""
 
 
 def expand_paths(glob_or_paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
@@ -83,6 +89,14 @@ def iter_file_scenarios(
         yield scenario
 
 
+def _skip(err: CorruptRecordError, on_skip: Callable[[CorruptRecordError], None] | None) -> None:
+    kind = "damaged data" if err.is_damaged_region else \
+        "invalid scenario" if isinstance(err, InvalidScenarioError) else "corrupt record"
+    log.warning("skipping %s: %s", kind, err)
+    if on_skip is not None:
+        on_skip(err)
+
+
 def iter_indexed_scenarios(
     path: str | os.PathLike,
     skip_corrupt: bool = False,
@@ -90,33 +104,63 @@ def iter_indexed_scenarios(
 ) -> Iterator[tuple[int, scenario_pb2.Scenario]]:
     """Stream ``(record index in the file, scenario)`` pairs of one file.
 
-    A framing error (bad checksum, truncated file) ends the file: with ``skip_corrupt`` it is logged and the
-    remaining records of that file are skipped (the framing cannot be trusted past it); a record that is framed
-    correctly but does not parse as a Scenario is skipped alone. Without ``skip_corrupt`` both raise an error
-    naming the file and record index. ``on_skip`` is called with each skipped error (to count them).
+    Without ``skip_corrupt`` the first corrupt record raises a :class:`CorruptRecordError` naming the file and
+    record index. With it, each is logged, passed to ``on_skip`` (to count them) and reading goes on: a record
+    with a bad payload checksum, or one framed correctly that does not parse as a Scenario, is skipped alone; a
+    corrupt length loses the bytes up to the next valid record header, a truncated tail the rest of the file
+    (those errors carry ``bytes_lost``; see :func:`niva.data.tfrecord.iter_indexed_records`). The protos are not
+    validated: :func:`iter_scenario_arrays` does that.
     """
-    try:
-        for index, payload in enumerate(iter_records(path)):
-            scenario = scenario_pb2.Scenario()
-            try:
-                scenario.ParseFromString(payload)
-            except DecodeError as exc:
-                err = ScenarioParseError(path, index, f"not a Scenario proto ({exc})")
-                if not skip_corrupt:
-                    raise err from exc
-                log.warning("skipping corrupt record: %s", err)
-                if on_skip:
-                    on_skip(err)
-                continue
-            yield index, scenario
-    except ScenarioParseError:
-        raise
-    except CorruptRecordError as err:
-        if not skip_corrupt:
-            raise
-        log.warning("skipping the rest of the file after a corrupt record: %s", err)
-        if on_skip:
-            on_skip(err)
+    on_corrupt = (lambda err: _skip(err, on_skip)) if skip_corrupt else None
+    for index, payload in iter_indexed_records(path, on_corrupt=on_corrupt):
+        scenario = scenario_pb2.Scenario()
+        try:
+            scenario.ParseFromString(payload)
+        except DecodeError as exc:
+            err = ScenarioParseError(path, index, f"not a Scenario proto ({exc})")
+            if not skip_corrupt:
+                raise err from exc
+            _skip(err, on_skip)
+            continue
+        yield index, scenario
+
+
+def iter_checked_scenarios(
+    path: str | os.PathLike,
+    skip_corrupt: bool = False,
+    on_skip: Callable[[CorruptRecordError], None] | None = None,
+    require_sim_agents: bool = False,
+) -> Iterator[tuple[int, scenario_pb2.Scenario, ScenarioArrays]]:
+    """Stream ``(record index, proto, arrays)`` for the valid scenarios of one file.
+
+    Each proto is converted (:func:`~niva.data.scenario.scenario_from_proto`) and validated
+    (:func:`~niva.data.scenario.validate_scenario`) as it is read, so a bad scenario is reported with its file and
+    record index like a corrupt record (an :class:`InvalidScenarioError`: raised, or skipped with ``skip_corrupt``)
+    instead of failing later in a job that cannot say where it came from.
+    """
+    for index, proto in iter_indexed_scenarios(path, skip_corrupt, on_skip):
+        try:
+            arrays = scenario_from_proto(proto)
+            validate_scenario(arrays, require_sim_agents)
+        except ScenarioFormatError as exc:
+            err = InvalidScenarioError(path, index, str(exc))
+            if not skip_corrupt:
+                raise err from exc
+            _skip(err, on_skip)
+            continue
+        yield index, proto, arrays
+
+
+def iter_scenario_arrays(
+    path: str | os.PathLike,
+    skip_corrupt: bool = False,
+    on_skip: Callable[[CorruptRecordError], None] | None = None,
+    require_sim_agents: bool = False,
+) -> Iterator[tuple[int, ScenarioArrays]]:
+    """Stream ``(record index, ScenarioArrays)`` for the valid scenarios of one file (see
+    :func:`iter_checked_scenarios`): what inspect, preprocess and rollout read."""
+    for index, _, arrays in iter_checked_scenarios(path, skip_corrupt, on_skip, require_sim_agents):
+        yield index, arrays
 
 
 def read_scenarios(

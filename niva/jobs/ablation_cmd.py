@@ -66,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
             return 0
         done = [r for _, r in rows if r is not None]
         if not done:
-            print(f"error: no finished cells in {out}/cells to report on", file=sys.stderr)
-            return 1
+            print(f"niva ablation: error: no finished cells in {out}/cells to report on (run the job first)",
+                  file=sys.stderr)
+            return 2
         from niva.jobs.ablation import JobResult
         from niva.jobs.ablation_report import write_reports
 

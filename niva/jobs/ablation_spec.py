@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from niva.errors import NivaError
 
 # Axis prefix -> which stage the value goes to. train.* axes change the trained model (one model per value);
 # eval.* axes change only the evaluation of a model (the neighbourhood ablation: one model, many evaluations).
@@ -57,7 +58,7 @@ JOB_METRICS = (
 KNOWN_METRICS = AGGREGATE_METRICS + JOB_METRICS
 
 
-class SpecError(ValueError):
+class SpecError(ValueError, NivaError):
     """A job spec is missing, does not parse, or has an invalid field (the message names file and field)."""
 
 

@@ -21,9 +21,10 @@ from typing import Any
 
 from niva.jobs.ablation import Cell, DataSet, TrainedModel
 from niva.jobs.ablation_spec import AblationSpec
+from niva.errors import NivaError
 
 
-class ComponentMissing(RuntimeError):
+class ComponentMissing(RuntimeError, NivaError):
     """A project component the job calls is not in this tree (or lacks the function the job needs)."""
 
 
@@ -322,8 +323,12 @@ def train_in_fresh_process(spec: AblationSpec, cell: Cell, data: DataSet, out_di
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
+    from niva.procs import watch_parent
+
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+    # watch_parent: a killed ablation job must not leave its training child running (holding the GPU / RAM)
+    with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=watch_parent,
+                             initargs=(os.getpid(),)) as pool:
         future = pool.submit(_train_with_threads, spec, cell, data, out_dir)
         try:
             return future.result()

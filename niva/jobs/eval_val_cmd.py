@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from niva.argtypes import positive
+
 DEFAULT_SYNTH_DIR = Path("data/synth")
 SYNTH_PROFILE = "default"  # the profile `make data` writes
 DEFAULT_OUT = Path("reports/eval-val")
@@ -48,13 +50,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", type=Path, default=DEFAULT_SYNTH_DIR,
                         help="where the synthetic data set lives / is generated (default data/synth)")
     parser.add_argument("--policies", default=None, help="comma-separated policy names (default: every available)")
-    parser.add_argument("--rollouts", type=int, default=32, help="rollouts per scenario (default 32)")
-    parser.add_argument("--max-scenarios", type=int, default=None,
+    parser.add_argument("--rollouts", type=positive, default=32, help="rollouts per scenario (default 32)")
+    parser.add_argument("--max-scenarios", type=positive, default=None,
                         help="validation scenarios per policy (default: sized to the engine, see the module doc)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default reports/eval-val)")
     parser.add_argument("--checkpoint", default=None, help="NIVA checkpoint (the niva policy needs one)")
     parser.add_argument("--rollout-seed", type=int, default=0, help="rollout seed")
-    parser.add_argument("--batch-size", type=int, default=8, help="scenarios per policy call")
+    parser.add_argument("--batch-size", type=positive, default=8, help="scenarios per policy call")
+    parser.add_argument("--skip-corrupt", action="store_true",
+                        help="skip corrupt records / invalid scenarios of the data (counted) instead of failing")
     add_scoring_arguments(parser)
 
 
@@ -116,6 +120,7 @@ def write_diagnosis(data: str, out: Path, policy: str, max_scenarios: int | None
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.data.tfrecord import CorruptRecordError
     from niva.jobs.evaluate_cmd import evaluate, print_doc
     from niva.sim.runner import rollouts_dir, run_rollouts
     from niva.wosac.leaderboard import write_leaderboard
@@ -149,19 +154,23 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         summary = run_rollouts(name, data, out, num_rollouts=args.rollouts, seed=args.rollout_seed,
                                workers=max(1, args.workers), max_scenarios=max_scenarios,
-                               batch_size=args.batch_size, policy_kwargs=kwargs, progress=not args.no_progress)
+                               batch_size=args.batch_size, policy_kwargs=kwargs, skip_corrupt=args.skip_corrupt,
+                               progress=not args.no_progress)
         print(f"[{name}] rollouts: {summary.simulated} simulated, {summary.skipped} resumed, "
-              f"{len(summary.failed)} failed ({time.perf_counter() - t0:.0f} s)")
+              f"{len(summary.failed)} failed ({time.perf_counter() - t0:.0f} s)"
+              + (f"; data: {summary.corrupt.describe()}" if summary.corrupt.count else ""))
         for message in summary.failed[:5]:
             print(f"  FAILED {message}", file=sys.stderr)
         try:
             doc, result = evaluate(rollouts_dir(out), data, out, name, config=args.config, engine=engine,
                                    workers=max(1, args.workers), max_scenarios=max_scenarios,
                                    official_sample=official_sample, bootstrap=args.bootstrap, seed=args.seed,
-                                   progress=not args.no_progress)
+                                   progress=not args.no_progress, skip_corrupt=args.skip_corrupt)
         except ScoringInterrupted as exc:
             print(f"niva eval-val: {exc}", file=sys.stderr)
             return 3
+        except CorruptRecordError:
+            raise  # the data itself is damaged: the CLI prints it once, with the --skip-corrupt hint
         except (FileNotFoundError, ValueError, RuntimeError) as exc:
             print(f"niva eval-val: [{name}] {exc}", file=sys.stderr)
             failures += 1

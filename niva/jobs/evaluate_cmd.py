@@ -11,6 +11,8 @@ import os
 import sys
 from pathlib import Path
 
+from niva.argtypes import bootstrap_count, non_negative, positive
+
 DEFAULT_DATA_DIR = "data/synth"
 
 
@@ -36,13 +38,13 @@ def infer_policy(rollouts_dir: Path) -> str:
 def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
     """Options shared with ``niva eval-val``."""
     parser.add_argument("--config", default="2024", help="metric config: 2024, 2025 or a textproto path (default 2024)")
-    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)),
+    parser.add_argument("--workers", type=positive, default=max(1, (os.cpu_count() or 1)),
                         help="official-engine worker processes (default: CPU count)")
     parser.add_argument("--engine", choices=("official", "fast", "both"), default=None,
                         help="official (the reference; default), fast (niva.wosac.fast) or both (parity evidence)")
     parser.add_argument("--official-sample", type=float, default=None,
                         help="engine both: re-score only this fraction (>= 2 scenarios) with the official engine")
-    parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% CIs")
+    parser.add_argument("--bootstrap", type=bootstrap_count, default=1000, help="bootstrap resamples for the 95%% CIs")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap / sampling seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -56,15 +58,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="report folder (default: the rollouts' parent for OUT/<policy>/rollouts, "
                              "else reports/<name>)")
     parser.add_argument("--policy", default=None, help="policy name for the tables (default: from the folder layout)")
-    parser.add_argument("--num-parameters", type=int, default=None, help="model parameter count for the tables")
-    parser.add_argument("--max-scenarios", type=int, default=None,
+    parser.add_argument("--num-parameters", type=non_negative, default=None, help="model parameter count for the tables")
+    parser.add_argument("--max-scenarios", type=positive, default=None,
                         help="score only the first N scenarios with rollouts")
+    parser.add_argument("--skip-corrupt", action="store_true",
+                        help="log and skip corrupt records in --data instead of failing")
     add_scoring_arguments(parser)
 
 
 def evaluate(rollouts: Path, data, out: Path, policy: str, config: str = "2024", engine: str | None = None,
              workers: int = 1, max_scenarios: int | None = None, official_sample: float | None = None,
-             num_parameters: int | None = None, bootstrap: int = 1000, seed: int = 0, progress: bool = True):
+             num_parameters: int | None = None, bootstrap: int = 1000, seed: int = 0, progress: bool = True,
+             skip_corrupt: bool = False):
     """Score + report; returns (metrics document, ScoringResult). Raises ScoringInterrupted on a crash."""
     from niva.wosac.report import write_run_report
     from niva.wosac.scoring import score_dataset
@@ -72,7 +77,7 @@ def evaluate(rollouts: Path, data, out: Path, policy: str, config: str = "2024",
     engine = engine or "official"  # the hook: eval-val passes its own choice once the fast engine lands
     result = score_dataset(rollouts, data, config=config, engine=engine, workers=workers, store_dir=out / "scoring",
                            max_scenarios=max_scenarios, official_sample=official_sample, sample_seed=seed,
-                           progress=progress)
+                           progress=progress, skip_corrupt=skip_corrupt)
     if not result.records:
         raise RuntimeError(
             f"no scenario could be scored (rollouts {rollouts}, data {data}): "
@@ -108,6 +113,7 @@ def print_doc(doc, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.data.tfrecord import CorruptRecordError
     from niva.wosac.scoring import ScoringInterrupted
 
     data = args.data
@@ -121,11 +127,13 @@ def run(args: argparse.Namespace) -> int:
             args.rollouts, data, out, args.policy or infer_policy(args.rollouts), config=args.config,
             engine=args.engine, workers=args.workers, max_scenarios=args.max_scenarios,
             official_sample=args.official_sample, num_parameters=args.num_parameters, bootstrap=args.bootstrap,
-            seed=args.seed, progress=not args.no_progress,
+            seed=args.seed, progress=not args.no_progress, skip_corrupt=args.skip_corrupt,
         )
     except ScoringInterrupted as exc:
         print(f"niva evaluate: {exc}", file=sys.stderr)
         return 3
+    except CorruptRecordError:
+        raise  # the CLI prints it, with the --skip-corrupt hint
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"niva evaluate: {exc}", file=sys.stderr)
         return 2

@@ -12,6 +12,8 @@ import json
 import sys
 from typing import Any
 
+from niva.argtypes import positive
+
 # Short column names for the human table, in MapType order (without UNSET, which gets its own column if present).
 _MAP_COLUMNS = [("lane", "lane"), ("road_line", "line"), ("road_edge", "edge"), ("stop_sign", "stop"),
                 ("crosswalk", "xwalk"), ("speed_bump", "bump"), ("driveway", "drive")]
@@ -20,8 +22,8 @@ _MAP_COLUMNS = [("lane", "lane"), ("road_line", "line"), ("road_edge", "edge"), 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("paths", nargs="+", metavar="PATH", help="Scenario TFRecord files, globs or directories")
     parser.add_argument("--json", action="store_true", help="one JSON object per scenario per line")
-    parser.add_argument("--skip-corrupt", action="store_true", help="log and skip corrupt records")
-    parser.add_argument("--max-scenarios", type=int, default=None, metavar="N", help="stop after N scenarios")
+    parser.add_argument("--skip-corrupt", action="store_true", help="log and skip corrupt records / invalid scenarios")
+    parser.add_argument("--max-scenarios", type=positive, default=None, metavar="N", help="stop after N scenarios")
 
 
 def summarize(arrays, path: str, record_index: int) -> dict[str, Any]:
@@ -59,53 +61,34 @@ def _row(rec: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from niva.data.scenario import ScenarioFormatError, scenario_from_proto
-    from niva.data.tfrecord import CorruptRecordError
-    from niva.data.womd import expand_paths, iter_indexed_scenarios
+    from niva.data.tfrecord import SkipTally
+    from niva.data.womd import expand_paths, iter_scenario_arrays
 
-    try:
-        paths = expand_paths(args.paths)
-    except FileNotFoundError as exc:
-        print(f"niva inspect: error: {exc}", file=sys.stderr)
-        return 1
+    # A missing path or a corrupt record (without --skip-corrupt) propagates: the CLI prints it on one line, exit 2.
+    paths = expand_paths(args.paths)
     out = sys.stdout
     total = 0
-    skipped: list[str] = []
-    status = 0
+    skipped = SkipTally()
     for path in paths:
         if not args.json:
             print(f"== {path}", file=out)
             print(_header(), file=out)
         count = 0
-        skipped_before = len(skipped)
-        try:
-            for index, proto in iter_indexed_scenarios(path, args.skip_corrupt, lambda e: skipped.append(str(e))):
-                try:
-                    arrays = scenario_from_proto(proto)
-                except ScenarioFormatError as exc:
-                    msg = f"{path}: record {index}: {exc}"
-                    if not args.skip_corrupt:
-                        raise CorruptRecordError(path, index, str(exc)) from exc
-                    print(f"niva inspect: skipping {msg}", file=sys.stderr)
-                    skipped.append(msg)
-                    continue
-                rec = summarize(arrays, str(path), index)
-                print(json.dumps(rec) if args.json else _row(rec), file=out, flush=args.json)
-                count += 1
-                total += 1
-                if args.max_scenarios is not None and total >= args.max_scenarios:
-                    break
-        except CorruptRecordError as exc:
-            print(f"niva inspect: error: {exc} (rerun with --skip-corrupt to skip it)", file=sys.stderr)
-            status = 1
-            break
+        skipped_before = len(skipped.messages)
+        for index, arrays in iter_scenario_arrays(path, args.skip_corrupt, skipped):
+            rec = summarize(arrays, str(path), index)
+            print(json.dumps(rec) if args.json else _row(rec), file=out, flush=args.json)
+            count += 1
+            total += 1
+            if args.max_scenarios is not None and total >= args.max_scenarios:
+                break
         if not args.json:
-            empty = count == 0 and len(skipped) == skipped_before
+            empty = count == 0 and len(skipped.messages) == skipped_before
             print(f"-- {count} scenario{'s' if count != 1 else ''}" + (" (empty file)" if empty else ""), file=out)
         if args.max_scenarios is not None and total >= args.max_scenarios:
             break
-    if skipped:
-        print(f"niva inspect: skipped {len(skipped)} corrupt record(s) or scenario(s)", file=sys.stderr)
-    if not args.json and status == 0:
+    if skipped.count:
+        print(f"niva inspect: {skipped.describe()}", file=sys.stderr)
+    if not args.json:
         print(f"{total} scenarios in {len(paths)} file(s)", file=out)
-    return status
+    return 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,22 +17,18 @@ def run(args: argparse.Namespace) -> int:
     from niva.model.config import NivaConfig
     from niva.model.niva import Niva
 
-    try:
-        if args.checkpoint:
-            from niva.model.train import load_checkpoint
+    if args.checkpoint:
+        from niva.model.train import load_checkpoint
 
-            model, cfg = load_checkpoint(args.checkpoint)
-        else:
-            cfg = NivaConfig.profile(args.profile)
-            if args.config:
-                from niva.jobs.train_cmd import _explicit_keys
+        model, cfg = load_checkpoint(args.checkpoint)
+    else:
+        cfg = NivaConfig.profile(args.profile)
+        if args.config:
+            from niva.jobs.train_cmd import _explicit_keys
 
-                over = NivaConfig.from_yaml(args.config)
-                cfg = cfg.replace(**{k: getattr(over, k) for k in _explicit_keys(args.config)})
-            model = Niva(cfg)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"niva model-info: error: {exc}", file=sys.stderr)
-        return 1
+            over = NivaConfig.from_yaml(args.config)
+            cfg = cfg.replace(**{k: getattr(over, k) for k in _explicit_keys(args.config)})
+        model = Niva(cfg)
     counts = model.parameter_counts()
     total = model.num_parameters()
     if args.json:

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from niva.argtypes import positive
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="scenario TFRecords (glob, file or folder)")
@@ -13,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder of <scenario_id>.binproto rollouts (required unless --control)")
     parser.add_argument("--out", required=True, type=Path, help="folder for the PNGs")
     parser.add_argument("--scenarios", nargs="+", default=None, help="scenario ids to plot (default: the first --max)")
-    parser.add_argument("--max", type=int, default=4, help="how many scenarios without --scenarios (default 4)")
+    parser.add_argument("--max", type=positive, default=4, help="how many scenarios without --scenarios (default 4)")
     parser.add_argument("--metrics", type=Path, default=None,
                         help="a run's scenario_metrics.csv/parquet, to print each scenario's scores in its title")
     from niva.sim.control_plot import add_control_arguments  # --control grid (sampler engineer's hook)
@@ -44,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         paths = plot_dataset(args.data, args.rollouts, args.out, scenario_ids=args.scenarios, max_plots=args.max,
                              metrics_by_id=_metrics_by_id(args.metrics))
     except (FileNotFoundError, KeyError, ValueError) as exc:
-        print(f"niva plot: {exc}", file=sys.stderr)
+        print(f"niva plot: error: {exc}", file=sys.stderr)
         return 2
     for p in paths:
         print(p)

@@ -5,17 +5,20 @@ from __future__ import annotations
 import argparse
 import sys
 
+from niva.argtypes import positive
+
 
 def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every job that builds a policy shares (rollout, submit-test, eval-val)."""
     parser.add_argument("--policy", required=False, default=None, help="policy name (`niva rollout --list-policies`)")
     parser.add_argument("--checkpoint", default=None, help="model checkpoint, for learned policies (e.g. niva)")
-    parser.add_argument("--rollouts", type=int, default=32, help="rollouts per scenario (submissions need 32)")
+    parser.add_argument("--rollouts", type=positive, default=32, help="rollouts per scenario (submissions need 32)")
     parser.add_argument("--seed", type=int, default=0, help="run seed (per-scenario seeds derive from it)")
-    parser.add_argument("--workers", type=int, default=1, help="processes, splitting the work by shard")
-    parser.add_argument("--max-scenarios", type=int, default=None, help="only the first N scenarios")
-    parser.add_argument("--batch-size", type=int, default=8, help="scenarios per policy call")
-    parser.add_argument("--skip-corrupt", action="store_true", help="skip corrupt records instead of failing")
+    parser.add_argument("--workers", type=positive, default=1, help="processes, splitting the work by shard")
+    parser.add_argument("--max-scenarios", type=positive, default=None, help="only the first N scenarios")
+    parser.add_argument("--batch-size", type=positive, default=8, help="scenarios per policy call")
+    parser.add_argument("--skip-corrupt", action="store_true",
+                        help="skip corrupt records / invalid scenarios instead of failing")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +44,7 @@ def data_arg(value: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.data.tfrecord import CorruptRecordError
     from niva.sim.runner import RunConfigMismatch, run_rollouts
 
     if args.list_policies:
@@ -68,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, workers=args.workers, max_scenarios=args.max_scenarios, batch_size=args.batch_size,
             policy_kwargs=policy_kwargs(args), skip_corrupt=args.skip_corrupt, progress=not args.quiet,
         )
+    except CorruptRecordError:
+        raise  # the CLI prints it, with the --skip-corrupt hint
     except (RunConfigMismatch, FileNotFoundError, ValueError) as exc:  # settings, paths, data unfit for the policy
         print(f"niva rollout: {exc}", file=sys.stderr)
         return 2
@@ -76,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
     if summary.simulated:
         print(f"policy time: {summary.ms_per_scenario:.1f} ms/scenario ({args.rollouts} rollouts x 80 steps); "
               f"wall {summary.wall_seconds:.1f} s")
+    if summary.corrupt.count:
+        print(f"niva rollout: {summary.corrupt.describe()}", file=sys.stderr)
     for message in summary.failed:
         print(f"  FAILED {message}")
     return 1 if summary.failed else 0

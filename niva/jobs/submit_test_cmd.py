@@ -12,6 +12,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from niva.argtypes import float_above
+
 DEFAULT_DATA_DIR = "data/synth"
 
 
@@ -21,8 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_policy_arguments(parser)
     parser.add_argument("--womd", default=None, help="a WOMD download (DIR/testing/*.tfrecord-*); default: synthetic")
     parser.add_argument("--out", default="submissions", help="archive OUT/<policy>.tar.gz, rollouts OUT/<policy>/")
-    parser.add_argument("--metadata", default="configs/submission.yaml", help="submission metadata (YAML/JSON)")
-    parser.add_argument("--max-shard-mb", type=float, default=512, help="largest shard of the archive")
+    parser.add_argument("--metadata", default=None,
+                        help="submission metadata (YAML/JSON); default configs/submission.yaml of the cwd, "
+                             "else of the repository")
+    parser.add_argument("--max-shard-mb", type=float_above(0), default=512, help="largest shard of the archive")
     parser.add_argument("--config", default="2024", help="metric config for the synthetic score: 2024, 2025, path")
     parser.add_argument("--engine", choices=("official", "fast", "both"), default=None,
                         help="scoring engine for the synthetic score (default official)")
@@ -56,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     from niva.sim.registry import get_policy
     from niva.sim.runner import RunConfigMismatch, run_rollouts
     from niva.wosac.submission import (SUBMISSION_ROLLOUTS, MetadataError, SubmissionError, load_metadata,
-                                       package_submission, rollout_path)
+                                       metadata_path, package_submission, rollout_path)
     from niva.wosac.validate import validate_archive
 
     synthetic = args.womd is None
@@ -78,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
                 progress=not args.quiet, data_dir=DEFAULT_DATA_DIR if synthetic else args.womd))
         policy = get_policy(args.policy, **kwargs)
     except (KeyError, TypeError, ValueError, FileNotFoundError) as exc:
-        print(f"niva submit-test: {exc}", file=sys.stderr)
+        print(f"niva submit-test: error: {exc}", file=sys.stderr)
         return 2
     if policy.uses_logged_future:
         print(f"niva submit-test: policy {args.policy} replays the logged future; the test split has none and such "
@@ -87,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         test_glob = _synthetic_test_glob(DEFAULT_DATA_DIR, args.workers) if synthetic else split_glob(args.womd, "testing")
     except FileNotFoundError as exc:
-        print(f"niva submit-test: {exc}", file=sys.stderr)
+        print(f"niva submit-test: error: {exc}", file=sys.stderr)
         return 2
     out_root = Path(args.out)
     work = out_root / args.policy
@@ -99,25 +103,26 @@ def run(args: argparse.Namespace) -> int:
                                num_rollouts=args.rollouts, seed=args.seed, workers=args.workers, max_scenarios=args.max_scenarios, batch_size=args.batch_size,
                                policy_kwargs=kwargs, skip_corrupt=args.skip_corrupt, progress=not args.quiet)
     except (RunConfigMismatch, FileNotFoundError, ValueError) as exc:  # settings, paths, data unfit for the policy
-        print(f"niva submit-test: {exc}", file=sys.stderr)
+        print(f"niva submit-test: error: {exc}", file=sys.stderr)
         return 2
     print(f"      {summary.simulated} simulated, {summary.skipped} resumed"
-          + (f", {summary.ms_per_scenario:.1f} ms/scenario" if summary.simulated else ""))
+          + (f", {summary.ms_per_scenario:.1f} ms/scenario" if summary.simulated else "")
+          + (f"; data: {summary.corrupt.describe()}" if summary.corrupt.count else ""))
     if summary.failed:
         for message in summary.failed:
             print(f"      FAILED {message}", file=sys.stderr)
         return 1
     print(f"[2/4] package -> {archive}")
     try:
-        metadata = load_metadata(args.metadata, num_model_parameters=policy.num_parameters, policy=args.policy,
+        metadata = load_metadata(metadata_path(args.metadata), num_model_parameters=policy.num_parameters, policy=args.policy,
                                  allow_placeholders=synthetic)
         # Exactly the scenarios of this run's data (not stale files of an earlier, larger run in the same folder).
         files = [rollout_path(work / "rollouts", sid) for sid in summary.scenario_ids]
         packed = package_submission(files, archive, metadata,
                                     max_shard_bytes=int(args.max_shard_mb * 2**20), progress=not args.quiet)
     except (MetadataError, SubmissionError) as exc:
-        print(f"niva submit-test: {exc}", file=sys.stderr)
-        return 1
+        print(f"niva submit-test: error: {exc}", file=sys.stderr)
+        return 2
     print(f"      {packed.num_scenarios} scenarios in {packed.num_shards} shard(s)")
     print(f"[3/4] validate {archive} against {test_glob}" + (" (a synthetic dry run: placeholder metadata only "
                                                               "warns)" if synthetic else ""))

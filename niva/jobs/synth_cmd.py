@@ -13,6 +13,8 @@ import argparse
 import json
 import sys
 
+from niva.argtypes import non_negative, positive
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from niva.data.synth.writer import PROFILES
@@ -20,12 +22,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder (WOMD layout: training/, validation/, testing/)")
     parser.add_argument("--profile", choices=sorted(PROFILES), default="default",
                         help="sizes and options: tiny (tests), default (make data), large (training experiments)")
-    parser.add_argument("--train", type=int, default=None, metavar="N", help="training scenarios (overrides profile)")
-    parser.add_argument("--val", type=int, default=None, metavar="N", help="validation scenarios")
-    parser.add_argument("--test", type=int, default=None, metavar="N", help="testing scenarios")
+    parser.add_argument("--train", type=non_negative, default=None, metavar="N", help="training scenarios (overrides profile)")
+    parser.add_argument("--val", type=non_negative, default=None, metavar="N", help="validation scenarios")
+    parser.add_argument("--test", type=non_negative, default=None, metavar="N", help="testing scenarios")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    parser.add_argument("--shard-size", type=int, default=None, metavar="N",
+    parser.add_argument("--workers", type=positive, default=1, help="parallel worker processes")
+    parser.add_argument("--shard-size", type=positive, default=None, metavar="N",
                         help="scenarios per shard (default 64; WOMD's own shards hold about 500)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a data set in --out that was made with other parameters or generator version")

@@ -14,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+from niva.argtypes import float_above, non_negative, positive
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default="cpu", choices=("cpu", "paper", "tiny"), help="base configuration")
@@ -29,17 +31,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="DIR", help="run directory: last.pt, tb/, summary.json "
                         "(default checkpoints/niva_<profile>)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt (bit-for-bit)")
-    parser.add_argument("--max-steps", type=int, help="optimiser steps (default: the profile's)")
-    parser.add_argument("--batch-size", type=int, help="scenarios per step over all processes")
-    parser.add_argument("--lr", type=float, help="peak learning rate")
-    parser.add_argument("--blocks", type=int, help="adaptive-norm blocks (ablation)")
-    parser.add_argument("--n-map", type=int, help="map neighbours per agent-step")
-    parser.add_argument("--n-agent", type=int, help="agent neighbours per agent-step")
-    parser.add_argument("--data-ratio", type=float, default=1.0, help="fraction of training scenarios (fixed by --seed)")
+    parser.add_argument("--max-steps", type=positive, help="optimiser steps (default: the profile's)")
+    parser.add_argument("--batch-size", type=positive, help="scenarios per step over all processes")
+    parser.add_argument("--lr", type=float_above(0), help="peak learning rate")
+    parser.add_argument("--blocks", type=positive, help="adaptive-norm blocks (ablation)")
+    parser.add_argument("--n-map", type=non_negative, help="map neighbours per agent-step")
+    parser.add_argument("--n-agent", type=non_negative, help="agent neighbours per agent-step")
+    parser.add_argument("--data-ratio", type=float_above(0), default=1.0, help="fraction of training scenarios (fixed by --seed)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", help="cpu | cuda | cuda:N (default: cuda when available)")
-    parser.add_argument("--threads", type=int, help="PyTorch CPU threads (default 1; see README)")
-    parser.add_argument("--workers", type=int, default=2, help="processes for data generation / preprocessing")
+    parser.add_argument("--threads", type=positive, help="PyTorch CPU threads (default 1; see README)")
+    parser.add_argument("--workers", type=positive, default=2, help="processes for data generation / preprocessing")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--export", metavar="PT", help="also write a weights-only copy with its provenance file "
                         "(`make train` writes the shipped default, models/niva_cpu.pt)")
@@ -49,44 +51,40 @@ def run(args: argparse.Namespace) -> int:
     from niva.model.config import NivaConfig
     from niva.model.train import ensure_synthetic_cache, ensure_womd_cache, train
 
-    try:
-        cfg = NivaConfig.profile(args.profile)
-        if args.config:  # only the fields the file names override the profile
-            over = NivaConfig.from_yaml(args.config)
-            cfg = cfg.replace(**{k: getattr(over, k) for k in _explicit_keys(args.config)})
-        changes = {"lr": args.lr, "n_blocks": args.blocks, "n_map": args.n_map, "n_agent": args.n_agent}
-        cfg = cfg.replace(**{k: v for k, v in changes.items() if v is not None})
-        if args.train_cache:
-            train_cache, val_cache = args.train_cache, args.val_cache
-        else:
-            root = Path(args.cache_root or ("data/cache/womd" if args.womd else "data/cache/synth"))
-            if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 builds data, the others wait
-                if args.womd:
-                    ensure_womd_cache(args.womd, root, workers=args.workers)
-                else:
-                    ensure_synthetic_cache(args.data, root, workers=args.workers)
+    cfg = NivaConfig.profile(args.profile)
+    if args.config:  # only the fields the file names override the profile
+        over = NivaConfig.from_yaml(args.config)
+        cfg = cfg.replace(**{k: getattr(over, k) for k in _explicit_keys(args.config)})
+    changes = {"lr": args.lr, "n_blocks": args.blocks, "n_map": args.n_map, "n_agent": args.n_agent}
+    cfg = cfg.replace(**{k: v for k, v in changes.items() if v is not None})
+    if args.train_cache:
+        train_cache, val_cache = args.train_cache, args.val_cache
+    else:
+        root = Path(args.cache_root or ("data/cache/womd" if args.womd else "data/cache/synth"))
+        if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 builds data, the others wait
+            if args.womd:
+                ensure_womd_cache(args.womd, root, workers=args.workers)
             else:
-                _wait_for(root / "training" / "manifest.json", root / "validation" / "manifest.json")
-            train_cache, val_cache = root / "training", root / "validation"
-        out = Path(args.out or f"checkpoints/niva_{args.profile}")
-        from niva.model.provenance import data_fingerprint
-        from niva.wosac.report import git_commit
+                ensure_synthetic_cache(args.data, root, workers=args.workers)
+        else:
+            _wait_for(root / "training" / "manifest.json", root / "validation" / "manifest.json")
+        train_cache, val_cache = root / "training", root / "validation"
+    out = Path(args.out or f"checkpoints/niva_{args.profile}")
+    from niva.model.provenance import data_fingerprint
+    from niva.wosac.report import git_commit
 
-        provenance = {"command": " ".join(["niva", *sys.argv[1:]]), "profile": args.profile, "config_file": args.config,
-                      "data": data_fingerprint(args.womd or args.data) if not args.train_cache else
-                      {"kind": "cache", "path": str(args.train_cache)},
-                      "git_commit": git_commit(), "seed": args.seed, "data_ratio": args.data_ratio}
-        result = train(cfg, train_cache=train_cache, val_cache=val_cache, out_dir=out, data_ratio=args.data_ratio,
-                       seed=args.seed, max_steps=args.max_steps, batch_size=args.batch_size, resume=args.resume,
-                       progress=not args.no_progress, device=args.device,
-                       threads=args.threads, provenance=provenance)
-        if args.export:
-            from niva.model.provenance import export
+    provenance = {"command": " ".join(["niva", *sys.argv[1:]]), "profile": args.profile, "config_file": args.config,
+                  "data": data_fingerprint(args.womd or args.data) if not args.train_cache else
+                  {"kind": "cache", "path": str(args.train_cache)},
+                  "git_commit": git_commit(), "seed": args.seed, "data_ratio": args.data_ratio}
+    result = train(cfg, train_cache=train_cache, val_cache=val_cache, out_dir=out, data_ratio=args.data_ratio,
+                   seed=args.seed, max_steps=args.max_steps, batch_size=args.batch_size, resume=args.resume,
+                   progress=not args.no_progress, device=args.device,
+                   threads=args.threads, provenance=provenance)
+    if args.export:
+        from niva.model.provenance import export
 
-            print(f"exported: {export(result.checkpoint_path, args.export)} (+ provenance json)")
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"niva train: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"exported: {export(result.checkpoint_path, args.export)} (+ provenance json)")
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     vi, vf = result.val_initial, result.val_final

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from niva.argtypes import positive
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("archive", help="the submission .tar.gz")
     parser.add_argument("--data", default=None, help="the test split's Scenario shards (glob / dir / list)")
     parser.add_argument("--allow-placeholders", action="store_true",
                         help="CHANGE-ME metadata only warns (a dry run that will not be uploaded)")
-    parser.add_argument("--max-per-kind", type=int, default=10, help="problems listed per kind")
+    parser.add_argument("--max-per-kind", type=positive, default=10, help="problems listed per kind")
     parser.add_argument("--quiet", action="store_true")
 
 

@@ -15,12 +15,17 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from niva.errors import NivaError
 
 
 # The sampling defaults a checkpoint carries: read at sampling time only, so they never change the trained function
 # (a resume may change them; the config fingerprint leaves them out).
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap"})
 
+
+
+class ConfigError(ValueError, NivaError):
+    """A NIVA config (YAML, profile or override) that names an unknown field or an impossible value."""
 
 @dataclass(frozen=True)
 class NivaConfig:
@@ -126,13 +131,13 @@ class NivaConfig:
 
     def __post_init__(self) -> None:
         if self.action_space not in ("displacement", "kinematic"):
-            raise ValueError(f"action_space must be 'displacement' (paper) or 'kinematic', got {self.action_space!r}")
+            raise ConfigError(f"action_space must be 'displacement' (paper) or 'kinematic', got {self.action_space!r}")
         if self.finetune_target not in ("best", "recovery"):
-            raise ValueError(f"finetune_target must be 'best' or 'recovery', got {self.finetune_target!r}")
+            raise ConfigError(f"finetune_target must be 'best' or 'recovery', got {self.finetune_target!r}")
         if self.sample_noise not in ("fixed", "fresh"):
-            raise ValueError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
+            raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
         if self.intention_prior not in ("global", "conditional"):
-            raise ValueError(f"intention_prior must be 'global' (paper) or 'conditional', got {self.intention_prior!r}")
+            raise ConfigError(f"intention_prior must be 'global' (paper) or 'conditional', got {self.intention_prior!r}")
 
     # -------------------------------------------------------------------------------------------- helpers
     @property
@@ -154,7 +159,7 @@ class NivaConfig:
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - set(names))
         if unknown:
-            raise ValueError(f"unknown NivaConfig field(s): {', '.join(unknown)}")
+            raise ConfigError(f"unknown NivaConfig field(s): {', '.join(unknown)}")
         fixed = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
         return cls(**fixed)
 
@@ -163,7 +168,7 @@ class NivaConfig:
         """Read a YAML file of field overrides (a top-level ``model:`` / ``train:`` split is also accepted)."""
         data = yaml.safe_load(Path(path).read_text()) or {}
         if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of NivaConfig fields, got {type(data).__name__}")
+            raise ConfigError(f"{path}: expected a mapping of NivaConfig fields, got {type(data).__name__}")
         flat: dict[str, Any] = {}
         for key, value in data.items():
             if key in ("model", "train") and isinstance(value, dict):
@@ -173,7 +178,7 @@ class NivaConfig:
         try:
             return cls.from_dict(flat)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: {exc}") from None
+            raise ConfigError(f"{path}: {exc}") from None
 
     def to_yaml(self, path: str | Path | None = None) -> str:
         text = yaml.safe_dump(self.to_dict(), sort_keys=False)
@@ -190,7 +195,7 @@ class NivaConfig:
             return cls(**CPU_PROFILE)
         if name == "tiny":
             return cls(**TINY_PROFILE)
-        raise ValueError(f"unknown profile {name!r}; choose paper, cpu or tiny")
+        raise ConfigError(f"unknown profile {name!r}; choose paper, cpu or tiny")
 
 
 # The CPU profile (`make train`, the shipped models/niva_cpu.pt): a narrower model trained for about an hour on 2

@@ -21,6 +21,8 @@ import torch
 
 from niva.atomic import atomic_write_text, atomic_write_with
 from niva.model.config import SAMPLING_FIELDS, NivaConfig
+from niva.errors import NivaError
+from niva.model.checkpoint import read_state
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "niva_cpu.pt"
 # Fields that change how a run is executed or logged, never the trained function.
@@ -29,7 +31,7 @@ RUN_ONLY_FIELDS = frozenset({"checkpoint_every", "eval_every", "eval_scenarios",
 RETRAIN = "retrain it with `make train` (about {minutes} min on 2 cores) or pass --checkpoint PATH"
 
 
-class CheckpointMismatch(ValueError):
+class CheckpointMismatch(ValueError, NivaError):
     """A checkpoint that does not fit the data or the code it is used with."""
 
 
@@ -66,7 +68,7 @@ def machine() -> dict[str, Any]:
 def export(checkpoint: str | os.PathLike, target: str | os.PathLike) -> Path:
     """A weights-only copy of a training checkpoint (model, config, provenance; no optimiser state) at
     ``target``, and its provenance as ``<target stem>.provenance.json``."""
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = read_state(checkpoint)
     keep = {k: state[k] for k in ("model", "config", "step", "num_parameters", "provenance", "history",
                                   "val_initial", "data_ratio", "num_train_scenarios") if k in state}
     target = Path(target)
@@ -89,7 +91,7 @@ def check_fits(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None
                profile: str | None = None) -> dict[str, Any]:
     """Raise :class:`CheckpointMismatch` if ``checkpoint`` was trained on another data set than ``data_dir`` (when
     both are known) or if its config no longer equals ``NivaConfig.profile(profile)``; returns its provenance."""
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = read_state(checkpoint)
     prov = dict(state.get("provenance") or {})
     minutes = int(round(float(prov.get("wall_s") or 3600) / 60))
     how = RETRAIN.format(minutes=minutes)

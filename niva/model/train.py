@@ -29,7 +29,8 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from niva.atomic import atomic_write_text, atomic_write_with
 from niva.data.features import FeatureDataset, NivaBatch, collate
-from niva.model.config import SAMPLING_FIELDS, NivaConfig
+from niva.model.checkpoint import CheckpointError, read_state
+from niva.model.config import SAMPLING_FIELDS, ConfigError, NivaConfig
 from niva.model.finetune import finetune_loss
 from niva.model.niva import Niva
 
@@ -86,7 +87,7 @@ def lr_factor(step: int, cfg: NivaConfig, total_steps: int) -> float:
 def subset_indices(n: int, data_ratio: float, seed: int) -> list[int]:
     """A fixed subset of ``round(ratio * n)`` (at least 1) scenario indices, chosen by ``seed``, in file order."""
     if not 0.0 < data_ratio <= 1.0:
-        raise ValueError(f"data_ratio must be in (0, 1], got {data_ratio}")
+        raise ConfigError(f"data_ratio must be in (0, 1], got {data_ratio}")
     if data_ratio >= 1.0:
         return list(range(n))
     k = max(1, int(round(data_ratio * n)))
@@ -168,15 +169,14 @@ def save_checkpoint(path: Path, model: Niva, optimizer, scheduler, step: int, ex
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> tuple[Niva, NivaConfig]:
     """``(model in eval mode, config)`` from a checkpoint written by :func:`train`."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no NIVA checkpoint there (train one with `make train` or `niva train`)")
-    state = torch.load(path, map_location=map_location, weights_only=False)
+    state = read_state(path, map_location)
     cfg = NivaConfig.from_dict(state["config"])
     model = Niva(cfg)
     missing, unexpected = model.load_state_dict(state["model"], strict=False)
     # checkpoints from before the prior's action skip existed: a zero skip is exactly the old model
     if unexpected or set(missing) - {"action_skip.weight"}:
-        raise ValueError(f"{path}: not a checkpoint of this NIVA (missing {missing}, unexpected {unexpected})")
+        raise CheckpointError(f"{path}: not a checkpoint of this NIVA (missing {missing}, unexpected {unexpected}); "
+                              "retrain it (`make train`)")
     return model.to(map_location).eval(), cfg
 
 
@@ -299,7 +299,7 @@ def train(
     train_set = _open_dataset(train_cache)
     indices = subset_indices(len(train_set), data_ratio, seed)
     if len(indices) < world:
-        raise ValueError(f"{len(indices)} training scenarios for {world} processes")
+        raise ConfigError(f"{len(indices)} training scenarios for {world} processes")
     features = FeatureDataset(train_set, cfg, indices)
     per_rank = max(1, cfg.batch_size // world)
     sampler = DistributedSampler(features, num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True)
@@ -324,12 +324,12 @@ def train(
     val_initial: dict[str, float] = {}
     ckpt_path = out_dir / "last.pt"
     if resume and ckpt_path.is_file():
-        state = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        state = read_state(ckpt_path, dev)
         saved = NivaConfig.from_dict(state["config"])
         differ = sorted(k for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v)
         hard = [k for k in differ if k not in RESUMABLE_CHANGES]
         if hard:
-            raise ValueError(f"{ckpt_path}: resuming with other {', '.join(hard)} than the checkpoint's; "
+            raise ConfigError(f"{ckpt_path}: resuming with other {', '.join(hard)} than the checkpoint's; "
                              "use the same config/options (or a new --out)")
         if differ and is_main:
             print(f"resuming {ckpt_path} with changed {', '.join(differ)} (the schedule is no longer bit-for-bit "

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from niva.argtypes import positive
+
 
 def add_control_arguments(parser: argparse.ArgumentParser) -> None:
     """The options ``niva plot`` gains for the control grid (called from ``niva/jobs/plot_cmd.py``)."""
@@ -27,7 +29,7 @@ def add_control_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--agent", type=int, default=None, help="object id of the agent to control (default: the "
                    "evaluated vehicle that travels farthest)")
     g.add_argument("--styles", default="-2,0,2", help="aggressiveness values (prior std) for the rows")
-    g.add_argument("--control-rollouts", type=int, default=8, help="rollouts per cell")
+    g.add_argument("--control-rollouts", type=positive, default=8, help="rollouts per cell")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--style-data", default="data/synth",
                    help="data set whose training split fits the aggressiveness direction when none is saved")

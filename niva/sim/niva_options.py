@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import argparse
 
+from niva.argtypes import non_negative
+
 _OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "intention",
             "aggressiveness", "style_direction")
 
 
 def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("NIVA policy (only with --policy niva)")
-    g.add_argument("--n-map", type=int, default=None, help="map neighbours per agent-step (default: the checkpoint's)")
-    g.add_argument("--n-agent", type=int, default=None, help="agent neighbours per agent-step (default: the checkpoint's)")
+    g.add_argument("--n-map", type=non_negative, default=None, help="map neighbours per agent-step (default: the checkpoint's)")
+    g.add_argument("--n-agent", type=non_negative, default=None, help="agent neighbours per agent-step (default: the checkpoint's)")
     g.add_argument("--device", default=None, help="cpu | cuda | auto (default cpu)")
     g.add_argument("--noise", choices=("fixed", "fresh"), default=None,
                    help="one noise vector per agent and rollout (fixed, the paper) or a fresh one every step "

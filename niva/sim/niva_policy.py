@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from niva.model.config import ConfigError
 from niva.data.features import collate, scene_features
 from niva.sim.batch import NUM_HISTORY_STEPS, SimBatch
 from niva.sim.policy import Policy, StepObservation
@@ -72,7 +73,7 @@ def _flag(value) -> bool:
     """A boolean option given as a bool or as text ("true" / "false", "1" / "0": from the command line)."""
     if isinstance(value, str):
         if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
-            raise ValueError(f"expected true or false, got {value!r}")
+            raise ConfigError(f"expected true or false, got {value!r}")
         return value.lower() in ("true", "1", "yes")
     return bool(value)
 
@@ -85,13 +86,14 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
 
 def load_model(checkpoint: str | os.PathLike, device: torch.device | str = "cpu"):
     """(model in eval mode, config) from a training checkpoint (``niva.model.train.load_checkpoint``)."""
+    from niva.model.checkpoint import CheckpointError
     from niva.model.train import load_checkpoint
 
     try:
         model, cfg = load_checkpoint(checkpoint, map_location=device)
     except RuntimeError as exc:  # state_dict mismatch: a checkpoint of an older/newer model version
         first = str(exc).strip().splitlines()
-        raise ValueError(f"NIVA checkpoint {checkpoint} does not fit the current model code "
+        raise CheckpointError(f"NIVA checkpoint {checkpoint} does not fit the current model code "
                          f"({' '.join(l.strip() for l in first[:2])}); retrain it (`make train`)") from exc
     return model.eval(), cfg
 
@@ -119,7 +121,7 @@ class NivaPolicy(Policy):
         self.device = resolve_device(device)
         if model is None:
             if checkpoint is None:
-                raise ValueError("the niva policy needs --checkpoint PATH (train one with `make train`)")
+                raise ConfigError("the niva policy needs --checkpoint PATH (train one with `make train`)")
             model, _ = load_model(checkpoint, self.device)
         self.model = model.to(self.device).eval()
         self.checkpoint = None if checkpoint is None else str(checkpoint)

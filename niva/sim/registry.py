@@ -13,6 +13,7 @@ import inspect
 from typing import Any
 
 from niva.sim.policy import Policy
+from niva.errors import NivaError
 
 _REGISTRY: dict[str, str] = {
     "constant-velocity": "niva.sim.baselines:ConstantVelocityPolicy",
@@ -24,7 +25,7 @@ _REGISTRY: dict[str, str] = {
 DIAGNOSTIC_POLICIES = frozenset({"niva-oracle-latents"})
 
 
-class UnknownPolicyError(KeyError):
+class UnknownPolicyError(KeyError, NivaError):
     def __str__(self) -> str:  # KeyError quotes its message; say it plainly
         return str(self.args[0])
 

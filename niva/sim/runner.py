@@ -2,8 +2,11 @@
 
 Outputs, under ``OUT/rollouts/``:
 - ``<scenario_id>.binproto``: one validated ``ScenarioRollouts`` per scenario, written atomically. A rerun skips the
-  scenarios whose file exists, so a killed job resumes where it stopped.
-- ``_timing.jsonl``: one line per simulated scenario (``ms`` = policy wall time per scenario of its batch).
+  scenarios whose file exists, so a killed job resumes where it stopped - after checking each such file against
+  the length and crc32 its timing line recorded (files without them are parsed instead): a damaged file (cut by a
+  full disk, a failed copy) is deleted and redone, with a warning naming it (:func:`verify_finished_rollouts`).
+- ``_timing.jsonl``: one line per simulated scenario (``ms`` = policy wall time per scenario of its batch; ``bytes``
+  and ``crc32`` of the file written).
 - ``_run.json``: policy, its settings, seed and rollout count; a rerun with other settings into the same folder is
   refused (it would mix two policies' rollouts).
 
@@ -14,12 +17,15 @@ the files are byte-identical whatever ``batch_size`` and ``workers`` are.
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing
 import os
 import time
+import zlib
 from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from multiprocessing.managers import SyncManager
 from pathlib import Path
 from typing import Any
 
@@ -29,13 +35,18 @@ from niva.sim.batch import (NUM_HISTORY_STEPS, TOTAL_STEPS, SignalSchedule, SimB
                             signal_schedule)
 from niva.sim.policy import Policy, StepObservation
 from niva.sim.rollouts import NUM_FUTURE_STEPS, Rollouts
+from niva.data.tfrecord import SkipTally
+from niva.errors import NivaError
+from niva.procs import watch_parent
+
+log = logging.getLogger(__name__)
 
 ROLLOUTS_SUBDIR = "rollouts"
 TIMING_FILE = "_timing.jsonl"
 RUN_FILE = "_run.json"
 
 
-class RunConfigMismatch(RuntimeError):
+class RunConfigMismatch(RuntimeError, NivaError):
     """The output folder already holds rollouts made with other settings."""
 
 
@@ -118,6 +129,8 @@ class RolloutSummary:
     simulated: int = 0
     skipped: int = 0
     failed: list[str] = field(default_factory=list)
+    damaged: list[str] = field(default_factory=list)  # "<file> is damaged (...): redoing it", one per damaged file
+    corrupt: SkipTally = field(default_factory=SkipTally)  # input records skipped or lost with skip_corrupt
     scenario_ids: list[str] = field(default_factory=list)  # scenarios with a rollout file, in data order
     policy_seconds: float = 0.0
     wall_seconds: float = 0.0
@@ -157,6 +170,86 @@ def _append_line(path: Path, record: dict[str, Any]) -> None:
         os.close(fd)
 
 
+def file_digest(path: str | os.PathLike) -> tuple[int, str]:
+    """(length in bytes, crc32 as 8 hex digits) of a file: recorded when a rollout file is written, compared when
+    a resumed run would skip it (crc32: cheap, and a cut or overwritten file cannot keep both)."""
+    crc, size = 0, 0
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            crc = zlib.crc32(chunk, crc)
+            size += len(chunk)
+    return size, f"{crc:08x}"
+
+
+def rollout_damage(path: Path, record: dict[str, Any] | None, num_rollouts: int) -> str | None:
+    """Why the finished rollout file ``path`` cannot be trusted (e.g. "5000 bytes, expected 81234"), or None.
+
+    With ``bytes``/``crc32`` in its timing ``record`` the file must match both; a file without them (written by an
+    older niva, or by a job killed between writing the file and its timing line) must parse as a ``ScenarioRollouts``
+    of this scenario with ``num_rollouts`` joint scenes of one agent count whose very last trajectory has all its
+    steps - what a cut file cannot have (the full per-object check would cost minutes on a 44k-scenario folder;
+    the files were validated before they were written).
+    """
+    from niva.wosac.submission import ROLLOUT_SUFFIX, SUBMISSION_STEPS, TRAJECTORY_FIELDS, read_scenario_rollouts
+
+    try:
+        size = path.stat().st_size
+        if record is not None and "bytes" in record and "crc32" in record:
+            if size != record["bytes"]:
+                return f"{size} bytes, expected {record['bytes']}"
+            size, crc = file_digest(path)
+            return None if crc == record["crc32"] else f"{size} bytes, crc32 {crc}, expected {record['crc32']}"
+        proto = read_scenario_rollouts(path)
+    except OSError as exc:
+        return f"unreadable: {exc.strerror or exc}"
+    except Exception:  # noqa: BLE001 - SubmissionError or anything else the parser raises: the file is unusable
+        return f"{size} bytes, not a complete ScenarioRollouts"
+    scenario_id = path.name[: -len(ROLLOUT_SUFFIX)]
+    if proto.scenario_id != scenario_id:
+        return f"{size} bytes, holds scenario {proto.scenario_id!r}"
+    scenes = proto.joint_scenes
+    if len(scenes) != num_rollouts:
+        return f"{size} bytes, {len(scenes)} joint scenes, expected {num_rollouts}"
+    agents = {len(scene.simulated_trajectories) for scene in scenes}
+    if len(agents) != 1 or 0 in agents:
+        return f"{size} bytes, joint scenes of {sorted(agents)} agents"
+    last = scenes[-1].simulated_trajectories[-1]
+    steps = min(len(getattr(last, name)) for name in TRAJECTORY_FIELDS)
+    return None if steps == SUBMISSION_STEPS else f"{size} bytes, last trajectory has {steps} steps"
+
+
+def verify_finished_rollouts(rdir: str | os.PathLike, num_rollouts: int) -> list[str]:
+    """Check every rollout file a resumed run would skip; delete the damaged ones so this run redoes them.
+
+    Why here and not at the skip: the check runs once, in the parent, before any worker starts, so the workers'
+    "the file exists" test stays a plain stat. Returns one message per damaged file, each also logged as a
+    warning: ``OUT/rollouts/X.binproto is damaged (5000 bytes, expected 81234): redoing it``. An intact folder is
+    left untouched (only read).
+    """
+    from niva.wosac.submission import ROLLOUT_SUFFIX, list_rollout_files
+
+    rdir = Path(rdir)
+    files = list_rollout_files(rdir) if rdir.is_dir() else []
+    if not files:
+        return []
+    records = read_timing(rdir)
+
+    def check(path: Path) -> str | None:
+        return rollout_damage(path, records.get(path.name[: -len(ROLLOUT_SUFFIX)]), num_rollouts)
+
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:  # crc32 and reads release the GIL
+        reasons = list(pool.map(check, files))
+    messages = []
+    for path, reason in zip(files, reasons):
+        if reason is None:
+            continue
+        message = f"{path} is damaged ({reason}): redoing it"
+        log.warning(message)
+        path.unlink(missing_ok=True)
+        messages.append(message)
+    return messages
+
+
 def _check_run_manifest(rdir: Path, manifest: dict[str, Any]) -> None:
     from niva.atomic import atomic_write_text
 
@@ -176,8 +269,11 @@ def _check_run_manifest(rdir: Path, manifest: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
-def _shard_limits(paths: Sequence[Path], max_scenarios: int | None) -> list[tuple[Path, int | None]]:
-    """(shard, at most this many leading records) so that the first ``max_scenarios`` scenarios are processed."""
+def _shard_limits(paths: Sequence[Path], max_scenarios: int | None,
+                  skip_corrupt: bool = False) -> list[tuple[Path, int | None]]:
+    """(shard, at most this many leading records) so that the first ``max_scenarios`` scenarios are processed.
+
+    With ``skip_corrupt`` a damaged region is passed over here as the reader will pass over it (no error twice)."""
     if max_scenarios is None:
         return [(p, None) for p in paths]
     from niva.data.tfrecord import iter_records
@@ -188,7 +284,7 @@ def _shard_limits(paths: Sequence[Path], max_scenarios: int | None) -> list[tupl
         if left <= 0:
             break
         count = 0
-        for _ in iter_records(p, verify=False):
+        for _ in iter_records(p, verify=False, on_corrupt=(lambda err: None) if skip_corrupt else None):
             count += 1
             if count >= left:
                 break
@@ -214,8 +310,7 @@ _WORKER_POLICY: dict[str, Policy] = {}  # per process: a named policy (a model) 
 
 def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
     """Simulate and write every missing scenario of one shard. Returns counts; progress(n_simulated, n_skipped)."""
-    from niva.data.scenario import scenario_from_proto
-    from niva.data.womd import iter_file_scenarios
+    from niva.data.womd import iter_checked_scenarios
     from niva.wosac.submission import SubmissionError, export_rollouts, rollout_path
 
     key = task.policy.cache_key()
@@ -226,15 +321,17 @@ def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
             _WORKER_POLICY[key] = policy
     rdir = Path(task.rdir)
     timing = rdir / TIMING_FILE
-    result = {"simulated": 0, "skipped": 0, "failed": [], "policy_seconds": 0.0, "scenario_ids": []}
+    result = {"simulated": 0, "skipped": 0, "failed": [], "policy_seconds": 0.0, "scenario_ids": [],
+              "corrupt": SkipTally()}
     order: list[str] = []  # every scenario of the shard in data order; those that end with a file are reported
     pending: list = []
+    pending_arrays: list = []  # the ScenarioArrays of pending, converted and validated as they were read
     done: set[str] = set()
 
     def flush() -> None:
         if not pending:
             return
-        arrays = [scenario_from_proto(p) for p in pending]
+        arrays = list(pending_arrays)
         seeds = [scenario_seed(task.seed, a.scenario_id) for a in arrays]
         batch = build_batch(arrays, seeds, include_future=policy.uses_logged_future)
         start = time.perf_counter()
@@ -245,25 +342,36 @@ def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
         for proto, ro in zip(pending, rollouts):
             t0 = time.perf_counter()
             try:
-                export_rollouts(ro, proto, rdir, task.num_rollouts)
+                written = export_rollouts(ro, proto, rdir, task.num_rollouts)
             except SubmissionError as exc:
                 result["failed"].append(str(exc))
                 continue
+            size, crc = file_digest(written)  # what a resumed run checks before it trusts the file
             _append_line(timing, {
                 "scenario_id": ro.scenario_id, "ms": round(ms, 3), "seconds": round(ms / 1000.0, 6),
                 "export_ms": round(1000.0 * (time.perf_counter() - t0), 3), "batch_size": len(pending),
                 "num_agents": ro.num_agents, "num_rollouts": task.num_rollouts, "policy": policy.name,
-                "shard": os.path.basename(task.path), "pid": os.getpid(),
+                "shard": os.path.basename(task.path), "pid": os.getpid(), "bytes": size, "crc32": crc,
             })
             result["simulated"] += 1
             done.add(ro.scenario_id)
         if progress is not None:
             progress(len(pending), 0)
         pending.clear()
+        pending_arrays.clear()
 
-    for index, proto in enumerate(iter_file_scenarios(task.path, skip_corrupt=task.skip_corrupt)):
-        if task.limit is not None and index >= task.limit:
-            break
+    def scenarios():  # the shard's valid scenarios among its first task.limit records (read no record past them)
+        if task.limit == 0:
+            return
+        for index, proto, arrays in iter_checked_scenarios(task.path, task.skip_corrupt, result["corrupt"],
+                                                           require_sim_agents=True):
+            if task.limit is not None and index >= task.limit:
+                return
+            yield proto, arrays
+            if task.limit is not None and index + 1 >= task.limit:
+                return
+
+    for proto, arrays in scenarios():
         order.append(proto.scenario_id)
         if rollout_path(rdir, proto.scenario_id).exists():
             done.add(proto.scenario_id)
@@ -272,6 +380,7 @@ def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
                 progress(0, 1)
             continue
         pending.append(proto)
+        pending_arrays.append(arrays)
         if len(pending) >= task.batch_size:
             flush()
     flush()
@@ -279,8 +388,10 @@ def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
     return result
 
 
-def _worker_init(threads: int) -> None:
-    """Split the cores between workers before any policy imports PyTorch (which reads these at import)."""
+def _worker_init(threads: int, parent_pid: int) -> None:
+    """End with the job (a killed job must not leave workers behind), and split the cores between workers before
+    any policy imports PyTorch (which reads these at import)."""
+    watch_parent(parent_pid)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
 
@@ -326,9 +437,10 @@ def run_rollouts(
         "policy": built.name, "policy_settings": built.describe(), "seed": int(seed), "num_rollouts": num_rollouts,
         "data": [str(p) for p in paths],
     })
+    damaged = verify_finished_rollouts(rdir, num_rollouts)  # before the workers: they skip what exists
     tasks = [_ShardTask(str(p), limit, spec, str(rdir), num_rollouts, int(seed), max(1, batch_size), skip_corrupt)
-             for p, limit in _shard_limits(paths, max_scenarios)]
-    summary = RolloutSummary(out_dir=rdir)
+             for p, limit in _shard_limits(paths, max_scenarios, skip_corrupt)]
+    summary = RolloutSummary(out_dir=rdir, damaged=damaged)
     started = time.perf_counter()
     bar = tqdm(total=max_scenarios, desc=f"rollout {built.name}", unit="scenario", disable=not progress)
 
@@ -344,6 +456,7 @@ def run_rollouts(
         summary.simulated += res["simulated"]
         summary.skipped += res["skipped"]
         summary.failed.extend(res["failed"])
+        summary.corrupt.merge(res["corrupt"])
         summary.policy_seconds += res["policy_seconds"]
 
     try:
@@ -359,12 +472,14 @@ def run_rollouts(
                     _WORKER_POLICY.pop(key, None)
         else:
             ctx = multiprocessing.get_context("spawn")
-            with ctx.Manager() as manager:
+            manager = SyncManager(ctx=ctx)
+            manager.start(watch_parent, (os.getpid(),))  # the queue's server process ends with the job too
+            with manager:
                 queue = manager.Queue()
                 n_workers = min(workers, len(tasks))
                 threads = max(1, (os.cpu_count() or 1) // n_workers)
                 with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_worker_init,
-                                         initargs=(threads,)) as pool:
+                                         initargs=(threads, os.getpid())) as pool:
                     futures = {pool.submit(_run_shard_in_worker, task, queue): i for i, task in enumerate(tasks)}
                     pending = set(futures)
                     while pending:

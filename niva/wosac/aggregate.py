@@ -98,6 +98,9 @@ def bucket_values(config, field_means: Mapping[str, float]) -> dict[str, float]:
 def bootstrap_resample_means(matrix: np.ndarray, n_resamples: int = 1000, seed: int = 0) -> np.ndarray:
     """[n_resamples, n_fields] means of scenario resamples drawn with replacement (seeded, reproducible)."""
     n = matrix.shape[0]
+    if n_resamples < 1 or n < 1:
+        raise ValueError(f"bootstrap needs at least one resample and one scenario (got {n_resamples} resamples, "
+                         f"{n} scenarios)")
     rng = np.random.default_rng(seed)
     out = np.empty((n_resamples, matrix.shape[1]))
     chunk = max(1, 2_000_000 // max(n, 1))  # bounded memory for 44k-scenario splits

@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from google.protobuf import text_format
+from niva.errors import NivaError
 
 # Challenge year -> file name inside waymo_open_dataset/wdl_limited/sim_agents_metrics/.
 NAMED_CONFIGS: dict[str, str] = {
@@ -19,7 +20,7 @@ NAMED_CONFIGS: dict[str, str] = {
 }
 
 
-class MetricsConfigError(ValueError):
+class MetricsConfigError(ValueError, NivaError):
     """A metric config name is unknown, or a textproto file is missing or does not parse."""
 
 

@@ -21,12 +21,14 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
 
 from niva.wosac.aggregate import METRIC_FIELDS
+from niva.errors import NivaError
+from niva.procs import watch_parent
 
 TL_GUARD_NO_LANES = "no surface-street lanes"
 TL_GUARD_NO_SIGNALS = "no traffic-signal states"
 
 
-class ScenarioScoringError(RuntimeError):
+class ScenarioScoringError(RuntimeError, NivaError):
     """Scoring one scenario failed; the message names the scenario and the rollout file (picklable)."""
 
 
@@ -123,8 +125,11 @@ def _quiet_stderr_fd():
         os.close(devnull)
 
 
-def _worker_init(config_name_or_path: str, intra_op_threads: int) -> None:
+def _worker_init(config_name_or_path: str, intra_op_threads: int, parent_pid: int) -> None:
+    """Load TensorFlow and the config once per worker; first of all, end with the job that started the worker
+    (an orphaned worker would hold ~0.9 GB of TensorFlow forever after a ``kill -9`` of ``niva evaluate``)."""
     global _WORKER_CONFIG
+    watch_parent(parent_pid)
     os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
     with _quiet_stderr_fd():  # import errors still surface as Python exceptions
         import tensorflow as tf
@@ -173,7 +178,7 @@ class OfficialScorerPool:
             max_workers=self.workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_init,
-            initargs=(str(config), threads),
+            initargs=(str(config), threads, os.getpid()),
         )
 
     def submit(self, scenario_bytes: bytes, rollout_path: str | os.PathLike) -> Future:

@@ -2,8 +2,9 @@
 
 Why this shape: scoring a WOMD split takes hours with the official engine, so every finished scenario is appended
 (and fsync'ed) to a JSONL store the moment it arrives; a crash, a killed worker or Ctrl-C loses nothing and the
-same command resumes, skipping every scenario whose rollout file is unchanged. Scenarios stream from the TFRecord
-shards with a bounded number in flight, so memory does not grow with the split.
+same command resumes, skipping every scenario whose rollout file is unchanged and whose stored record is intact
+(each line carries the crc32 of its record; see :class:`ScoreStore`). Scenarios stream from the TFRecord shards
+with a bounded number in flight, so memory does not grow with the split.
 
 Engines: ``official`` (the reference), ``fast`` (``niva.wosac.fast``, imported only when asked for), ``both``
 (fast on every scenario, official on all of them or on a seeded sample, and the largest per-field differences
@@ -16,10 +17,13 @@ from __future__ import annotations
 import hashlib
 import importlib
 import json
+import logging
 import os
 import random
+import re
 import time
 import warnings
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -29,8 +33,12 @@ from typing import Any
 
 from niva.wosac.config import NAMED_CONFIGS, load_metrics_config, resolve_config_path
 
+log = logging.getLogger(__name__)
+
 ENGINES = ("official", "fast", "both")
 FAST_BATCH = 64
+RECORD_CRC = "_crc32"  # the store line's checksum of its record; never part of the record itself
+_SCENARIO_ID = re.compile(r'"scenario_id"\s*:\s*("(?:[^"\\]|\\.)*")')
 
 
 class ScoringInterrupted(RuntimeError):
@@ -52,22 +60,92 @@ class ScoringResult:
 
 
 # ------------------------------------------------------------------------------------------------------- store
+def record_crc(record: dict[str, Any]) -> str:
+    """crc32 of a record's canonical JSON: stored on its line, so a resumed run can tell a damaged line from a score.
+
+    Canonical (sorted keys) JSON of the parsed record reproduces the written text exactly (floats print as their
+    shortest round-trip form), so the check needs no copy of the original bytes.
+    """
+    text = json.dumps(record, allow_nan=True, sort_keys=True)
+    return f"{zlib.crc32(text.encode('utf-8')):08x}"
+
+
+def _parse_line(raw: bytes) -> tuple[dict[str, Any] | None, str]:
+    """(record, "") for an intact store line, else (None, why it is damaged)."""
+    from niva.wosac.aggregate import METRIC_FIELDS
+
+    try:
+        rec = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return None, "not JSON"
+    if not isinstance(rec, dict) or not isinstance(rec.get("scenario_id"), str):
+        return None, "no scenario_id"
+    stored = rec.pop(RECORD_CRC, None)
+    if stored is not None and stored != record_crc(rec):
+        return None, f"crc32 {record_crc(rec)}, expected {stored}"
+    bad = [f for f in METRIC_FIELDS
+           if not isinstance(rec.get(f), (int, float)) or isinstance(rec.get(f), bool)]
+    if bad:
+        return None, f"{len(bad)} metric field(s) missing or not numbers, e.g. {bad[0]}"
+    return rec, ""
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
 class ScoreStore:
-    """Append-only JSONL of per-scenario results for one engine and config; tolerant of a torn last line."""
+    """Append-only JSONL of per-scenario results for one engine and config.
+
+    Each line is one record plus ``_crc32`` (:func:`record_crc`; lines of older stores without it are checked for
+    JSON, a scenario_id and every metric field instead). A damaged line - torn by a crash mid-write, cut by a full
+    disk, overwritten - is never trusted: its scenario is redone, with a warning naming the file, the line and the
+    scenario, and the store is rewritten without it (atomically; an intact store is only read), so the next
+    append starts on a line of its own and the warning is not repeated by every later run.
+    """
 
     def __init__(self, path: Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.records: dict[str, dict[str, Any]] = {}
+        self.damaged: list[str] = []  # the warnings given for this store's damaged lines
         if self.path.exists():
-            with open(self.path, encoding="utf-8") as f:
-                for line in f:
-                    try:
-                        rec = json.loads(line)
-                    except json.JSONDecodeError:
-                        continue  # a line torn by a crash mid-write: that scenario is simply redone
-                    self.records[rec["scenario_id"]] = rec
+            self._load()
         self._fh = None
+
+    def _load(self) -> None:
+        from niva.atomic import atomic_write_bytes
+
+        kept: list[bytes] = []
+        broken: list[tuple[int, str, str | None]] = []  # (line number, why, the scenario it names)
+        for number, raw in enumerate(self.path.read_bytes().split(b"\n"), start=1):
+            if not raw.strip():
+                continue
+            rec, why = _parse_line(raw)
+            if rec is None:
+                match = _SCENARIO_ID.search(raw.decode("utf-8", errors="replace"))
+                try:
+                    sid = json.loads(match.group(1)) if match else None
+                except json.JSONDecodeError:
+                    sid = None
+                broken.append((number, why, sid))
+                continue
+            kept.append(raw)
+            self.records[rec["scenario_id"]] = rec
+        if not broken:
+            return
+        for number, why, sid in broken:
+            if sid is not None and sid in self.records:
+                log.info("%s line %d is damaged (%s); scenario %s has a later intact line", self.path, number, why,
+                         sid)
+                continue
+            what = f"redoing scenario {sid}" if sid is not None else "ignoring it (it names no scenario)"
+            message = f"{self.path} line {number} is damaged ({why}): {what}"
+            log.warning(message)
+            self.damaged.append(message)
+        atomic_write_bytes(self.path, b"".join(line + b"\n" for line in kept))
 
     def done(self, scenario_id: str, fingerprint: str) -> dict[str, Any] | None:
         rec = self.records.get(scenario_id)
@@ -76,7 +154,10 @@ class ScoreStore:
     def append(self, record: dict[str, Any]) -> None:
         if self._fh is None:
             self._fh = open(self.path, "a", encoding="utf-8")
-        self._fh.write(json.dumps(record, allow_nan=True) + "\n")
+            if self._fh.tell() and not _ends_with_newline(self.path):
+                self._fh.write("\n")  # never glue a record onto a line cut short by a crash
+        line = {**record, RECORD_CRC: record_crc(record)}
+        self._fh.write(json.dumps(line, allow_nan=True) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())
         self.records[record["scenario_id"]] = record
@@ -101,12 +182,13 @@ def rollout_fingerprint(path: Path) -> str:
 
 
 # ------------------------------------------------------------------------------------------------------ inputs
-def iter_scenarios(paths: Sequence[Path]) -> Iterator[tuple[Path, Any]]:
-    """(file, Scenario proto) for every scenario of the files, streamed in file order."""
+def iter_scenarios(paths: Sequence[Path], skip_corrupt: bool = False) -> Iterator[tuple[Path, Any]]:
+    """(file, Scenario proto) for every scenario of the files, streamed in file order (corrupt records raise, or
+    are logged and skipped with ``skip_corrupt``)."""
     from niva.data.womd import iter_file_scenarios
 
     for path in paths:
-        for scenario in iter_file_scenarios(path):
+        for scenario in iter_file_scenarios(path, skip_corrupt=skip_corrupt):
             yield path, scenario
 
 
@@ -262,11 +344,13 @@ def score_dataset(
     official_sample: float | None = None,
     sample_seed: int = 0,
     progress: bool = True,
+    skip_corrupt: bool = False,
 ) -> ScoringResult:
     """Score every scenario of ``data`` that has ``<rollouts_dir>/<scenario_id>.binproto``; resumable.
 
     ``official_sample`` (engine 'both' only): re-score only this fraction (at least 2 scenarios) with the official
-    engine - the fast engine's parity evidence for large runs; None re-scores all.
+    engine - the fast engine's parity evidence for large runs; None re-scores all. ``skip_corrupt``: corrupt records
+    of ``data`` are logged and skipped (neither scored nor counted as missing) instead of raising.
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
@@ -291,7 +375,7 @@ def score_dataset(
     seen: set[str] = set()
     needed_files: list[Path] = []
     duplicates: list[str] = []
-    for path, scenario in iter_scenarios(paths):
+    for path, scenario in iter_scenarios(paths, skip_corrupt):
         sid = scenario.scenario_id
         if sid in seen:
             duplicates.append(sid)  # scored once: a scenario present twice in the data would count double
@@ -330,7 +414,7 @@ def score_dataset(
 
         def tasks(todo=todo) -> Iterator[tuple[str, bytes, Path, str]]:
             remaining = set(todo)
-            for _, scenario in iter_scenarios(needed_files):
+            for _, scenario in iter_scenarios(needed_files, skip_corrupt):
                 sid = scenario.scenario_id
                 if sid in remaining:
                     remaining.discard(sid)

@@ -14,6 +14,8 @@ so nothing it rejects can be written. Only protobuf is imported here (no TensorF
 from __future__ import annotations
 
 import dataclasses
+import gzip
+import math
 import os
 import re
 import tarfile
@@ -28,6 +30,7 @@ import numpy as np
 from niva.sim.rollouts import NUM_FUTURE_STEPS, Rollouts
 from niva.atomic import atomic_write_bytes
 from niva.grouping import group_by_budget
+from niva.errors import NivaError
 
 SUBMISSION_ROLLOUTS = 32  # JointScenes per scenario the server requires
 SUBMISSION_STEPS = NUM_FUTURE_STEPS
@@ -41,9 +44,10 @@ SHARD_NAME = re.compile(r"^(?P<stem>.*\.binproto)-(?P<index>\d{5})-of-(?P<total>
 PROTOBUF_LIMIT_BYTES = 2**31 - 1  # a serialized message above 2 GiB cannot be parsed (the tutorial's reason to shard)
 DEFAULT_MAX_SHARD_BYTES = 512 * 2**20  # well under the protobuf limit, and small enough to parse in little memory
 PLACEHOLDER_MARK = "CHANGE-ME"  # configs/submission.yaml ships with these; the validator refuses them for upload
+DEFAULT_METADATA = "configs/submission.yaml"  # relative to the cwd, else to the repository (see metadata_path)
 
 
-class SubmissionError(ValueError):
+class SubmissionError(ValueError, NivaError):
     """Rollouts that would make an invalid submission. Names the scenario (and object) so it can be fixed."""
 
     def __init__(self, scenario_id: str, message: str, object_id: int | None = None):
@@ -53,7 +57,7 @@ class SubmissionError(ValueError):
         super().__init__(f"{where}: {message}")
 
 
-class MetadataError(ValueError):
+class MetadataError(ValueError, NivaError):
     """The submission metadata file is missing, unreadable or lacks required fields."""
 
 
@@ -66,6 +70,7 @@ class Problem:
     message: str
     fix: str
     severity: str = "error"  # "error" | "warning"
+    object_id: int | None = None  # the object it concerns, so `niva package` can name it in a SubmissionError
 
     def __str__(self) -> str:
         return f"[{self.severity}] {self.kind}: {self.where}: {self.message} -> {self.fix}"
@@ -271,10 +276,12 @@ def check_scenario_rollouts(proto, expected_ids: Sequence[int] | None, where: st
                 values = getattr(st, name)
                 if len(values) != SUBMISSION_STEPS:
                     bad_len[(st.object_id, name, len(values))] = bad_len.get((st.object_id, name, len(values)), 0) + 1
-                elif st.object_id not in nonfinite:
-                    arr = np.asarray(values, dtype=np.float32)
-                    if not np.isfinite(arr).all():
-                        nonfinite[st.object_id] = (r, name, int(np.argwhere(~np.isfinite(arr))[0, 0]))
+                elif st.object_id not in nonfinite and not math.isfinite(sum(values)):
+                    # A sum of float32 values cannot overflow a Python float, so only NaN/inf make it non-finite
+                    # (3x cheaper than an array per field; this runs on every trajectory of the test set, twice).
+                    bad = np.flatnonzero(~np.isfinite(np.asarray(values, dtype=np.float64)))
+                    if bad.size:
+                        nonfinite[st.object_id] = (r, name, int(bad[0]))
         seen: set[int] = set()
         for oid in ids:
             if oid in seen:
@@ -289,22 +296,25 @@ def check_scenario_rollouts(proto, expected_ids: Sequence[int] | None, where: st
     for oid, n in sorted(missing.items()):
         problems.append(Problem("missing_sim_agent", f"{loc} object {oid}",
                                 f"sim agent (valid at step {CURRENT_TIME_INDEX}) missing from {n} joint scene(s)",
-                                fix_rerun + "; every object valid at step 10 must be simulated"))
+                                fix_rerun + "; every object valid at step 10 must be simulated", object_id=oid))
     for oid, n in sorted(extra.items()):
         problems.append(Problem("extra_object", f"{loc} object {oid}",
                                 f"object is not a sim agent of this scenario (in {n} joint scene(s))",
-                                fix_rerun + "; simulate only objects valid at step 10 (wrong data split?)"))
+                                fix_rerun + "; simulate only objects valid at step 10 (wrong data split?)",
+                                object_id=oid))
     for oid, n in sorted(dupes.items()):
         problems.append(Problem("duplicate_object", f"{loc} object {oid}",
-                                f"object appears more than once in {n} joint scene(s)", fix_rerun))
+                                f"object appears more than once in {n} joint scene(s)", fix_rerun, object_id=oid))
     for (oid, name, length), n in sorted(bad_len.items()):
         problems.append(Problem("step_count", f"{loc} object {oid}",
                                 f"{name} has {length} steps in {n} joint scene(s), expected {SUBMISSION_STEPS}",
-                                fix_rerun + f"; trajectories cover exactly the {SUBMISSION_STEPS} future steps 11..90"))
+                                fix_rerun + f"; trajectories cover exactly the {SUBMISSION_STEPS} future steps 11..90",
+                                object_id=oid))
     for oid, (r, name, t) in sorted(nonfinite.items()):
         problems.append(Problem("non_finite", f"{loc} object {oid}",
                                 f"non-finite {name} (first at joint scene {r}, future step {t})",
-                                fix_rerun + "; the policy produced NaN/inf (check its inputs and numerics)"))
+                                fix_rerun + "; the policy produced NaN/inf (check its inputs and numerics)",
+                                object_id=oid))
     return problems
 
 
@@ -388,6 +398,26 @@ def metadata_problems(values: dict[str, Any], where: str, allow_placeholders: bo
             problems.append(Problem("metadata_invalid", where, f"num_model_parameters {nparams!r} is not a number",
                                     "give the parameter count, e.g. 3200000 or 3.2M"))
     return problems
+
+
+def metadata_path(path: str | os.PathLike | None = None) -> Path:
+    """``--metadata`` as given, or the default: ``configs/submission.yaml`` of the cwd, else of this repository.
+
+    The default is relative, so ``niva package`` run outside the repository root would not find the shipped file;
+    when neither exists the error says where it looked.
+    """
+    if path is not None:
+        return Path(path)
+    here = Path(DEFAULT_METADATA)
+    if here.is_file():
+        return here
+    import niva
+
+    repo = Path(niva.__file__).resolve().parents[1] / DEFAULT_METADATA
+    if repo.is_file():
+        return repo
+    raise MetadataError(f"no metadata file: neither {here.resolve()} nor {repo} exists; pass --metadata FILE "
+                        f"(a filled-in copy of the repository's {DEFAULT_METADATA})")
 
 
 def load_metadata(path: str | os.PathLike, *, num_model_parameters: int | None = None, policy: str = "",
@@ -494,7 +524,12 @@ class PackageSummary:
     archive_bytes: int
 
 
-def _scenario_id_of(path: Path, payload: bytes) -> str:
+def _checked_scenario_id(path: Path, payload: bytes) -> str:
+    """The scenario id of one rollout file, refused (:class:`SubmissionError`) on any defect the validator reports.
+
+    The same :func:`check_scenario_rollouts` as ``niva validate-submission`` (minus the sim-agent ids, which need the
+    data), so nothing it would reject (NaN, wrong counts, duplicates) can be packaged.
+    """
     from google.protobuf.message import DecodeError
 
     proto = _pb().ScenarioRollouts()
@@ -502,10 +537,12 @@ def _scenario_id_of(path: Path, payload: bytes) -> str:
         proto.ParseFromString(payload)
     except DecodeError as exc:
         raise SubmissionError(path.stem, f"{path} is not a ScenarioRollouts protobuf ({exc})") from exc
-    if len(proto.joint_scenes) != SUBMISSION_ROLLOUTS:
-        raise SubmissionError(proto.scenario_id or path.stem,
-                              f"{path}: {len(proto.joint_scenes)} joint scenes, a submission needs "
-                              f"{SUBMISSION_ROLLOUTS} (re-run `niva rollout --rollouts 32`)")
+    errors = [p for p in check_scenario_rollouts(proto, None, f"rollout file {path}") if p.severity == "error"]
+    if errors:
+        first = errors[0]
+        more = f" (and {len(errors) - 1} more problem(s) in this file)" if len(errors) > 1 else ""
+        raise SubmissionError(proto.scenario_id or path.stem, f"{path}: {first.message}{more} -> {first.fix}",
+                              first.object_id)
     return proto.scenario_id
 
 
@@ -547,7 +584,7 @@ def package_submission(rollout_files: Iterable[str | os.PathLike], archive: str 
                     shard.write(header)
                     for i in members:
                         payload = files[i].read_bytes()
-                        sid = _scenario_id_of(files[i], payload)
+                        sid = _checked_scenario_id(files[i], payload)
                         if sid in seen:
                             raise SubmissionError(sid, f"present twice: {seen[sid]} and {files[i]}")
                         seen[sid] = files[i]
@@ -570,15 +607,27 @@ def package_submission(rollout_files: Iterable[str | os.PathLike], archive: str 
     return PackageSummary(archive, len(files), len(plan), uncompressed, archive.stat().st_size)
 
 
+def iter_archive_members(archive: str | os.PathLike) -> Iterator[tuple[tarfile.TarInfo, Any]]:
+    """Yield (member, file object or None) for every member of a tar.gz, then verify the gzip trailer.
+
+    One decompression pass. ``tarfile`` stops at the tar end marker and never reads the gzip trailer, so an archive
+    cut in its last bytes or with a wrong CRC-32 / length would pass; draining the gzip stream to its end makes
+    ``gzip`` check both (raising ``EOFError`` when cut, ``gzip.BadGzipFile`` when corrupt), as ``gzip -t`` does.
+    A member's file object is readable only until the next member is yielded (a streamed tar).
+    """
+    with open(archive, "rb") as raw, gzip.GzipFile(fileobj=raw, mode="rb") as gz:
+        with tarfile.open(fileobj=gz, mode="r|") as tar:
+            for member in tar:
+                yield member, tar.extractfile(member) if member.isfile() else None
+        while gz.read(1 << 20):
+            pass
+
+
 def iter_archive_shards(archive: str | os.PathLike) -> Iterator[tuple[tarfile.TarInfo, bytes]]:
-    """Yield (member, bytes) for every regular file of a submission archive, one at a time."""
-    with tarfile.open(archive, mode="r:gz") as tar:
-        for member in tar:
-            if not member.isfile():
-                continue
-            f = tar.extractfile(member)
-            data = f.read() if f is not None else b""
-            yield member, data
+    """Yield (member, bytes) for every regular file of a submission archive, one at a time (trailer verified)."""
+    for member, f in iter_archive_members(archive):
+        if f is not None:
+            yield member, f.read()
 
 
 def parse_shard(data: bytes):
@@ -601,5 +650,6 @@ __all__ = [
     "sim_agent_ids", "check_rollouts", "to_scenario_rollouts", "from_scenario_rollouts", "export_rollouts",
     "write_scenario_rollouts", "read_scenario_rollouts", "rollout_path", "list_rollout_files",
     "check_scenario_rollouts", "metadata_problems", "load_metadata", "metadata_from_proto", "plan_shards",
-    "package_submission", "iter_archive_shards", "parse_shard", "shard_name", "human_bytes",
+    "metadata_path", "package_submission", "iter_archive_members", "iter_archive_shards", "parse_shard", "shard_name",
+    "human_bytes",
 ]

@@ -1,15 +1,17 @@
 """``niva validate-submission``: the full pre-upload check of a WOSAC archive, every problem with its fix.
 
 The server answers most defects with a bare "Invalid submission". This re-reads the archive exactly as uploaded
-and reports all of them at once: a non-gzip or truncated archive, shard names off the server's pattern or badly
-numbered, shards that are not ``SimAgentsChallengeSubmission``, missing/placeholder/inconsistent metadata, scenarios
-missing, extra or present twice, wrong joint-scene counts, missing sim agents or extra objects, wrong step counts,
-non-finite values, and the sizes. The official ``submission_specs.validate_scenario_rollouts`` runs last on every
-scenario our checks passed, so the report is never more lenient than the package.
+and reports all of them at once: a non-gzip, truncated or corrupt archive (to the end of the gzip stream, its CRC
+and length checked), files that are not shards, shard names off the server's pattern or badly numbered, shards that
+are not ``SimAgentsChallengeSubmission``, missing/placeholder/inconsistent metadata, scenarios missing, extra or
+present twice, wrong joint-scene counts, missing sim agents or extra objects, wrong step counts, non-finite values,
+and the sizes. The official ``submission_specs.validate_scenario_rollouts`` runs last on every scenario our checks
+passed, so the report is never more lenient than the package (which runs the same per-scenario checks).
 """
 
 from __future__ import annotations
 
+import gzip
 import os
 import tarfile
 import zlib
@@ -21,7 +23,7 @@ from typing import Any
 
 from niva.wosac.submission import (
     PROTOBUF_LIMIT_BYTES, SHARD_NAME, SERVER_SHARD_NAME, SUBMISSION_ROLLOUTS, Problem, check_scenario_rollouts,
-    human_bytes, metadata_from_proto, metadata_problems, parse_shard,
+    human_bytes, iter_archive_members, metadata_from_proto, metadata_problems, parse_shard,
 )
 
 _GZIP_MAGIC = b"\x1f\x8b"
@@ -140,75 +142,79 @@ def validate_archive(archive: str | os.PathLike, data: str | os.PathLike | Itera
     first_shard = ""
     bar = tqdm(desc="validate", unit="scenario", total=report.num_expected_scenarios, disable=not progress)
     try:
-        with tarfile.open(archive, mode="r:gz") as tar:
-            for member in tar:
-                where = f"shard {member.name}"
-                if member.isdir():
+        for member, fobj in iter_archive_members(archive):
+            where = f"shard {member.name}"
+            if member.isdir():
+                continue
+            if not member.isfile():
+                add(Problem("shard_not_file", where, "archive member is a link or device, not a file",
+                            REPACKAGE))
+                continue
+            base = os.path.basename(member.name)
+            if not SERVER_SHARD_NAME.match(base):
+                # Not a shard at all (a README, a stray file): one problem, not also a parse error or a count.
+                add(Problem("shard_name", where, "not a shard: the server reads only *.binproto-NNNNN-of-NNNNN "
+                            "files", "remove it from the archive (or " + REPACKAGE + ")"))
+                continue
+            if "/" in member.name.strip("./") or not SHARD_NAME.match(base):
+                add(Problem("shard_name", where,
+                            "name must be at the archive root and match *.binproto-NNNNN-of-NNNNN",
+                            "rename to submission.binproto-00000-of-000NN (or " + REPACKAGE + ")"))
+            shard_names.append(base)
+            report.num_shards += 1
+            report.uncompressed_bytes += member.size
+            report.largest_shard_bytes = max(report.largest_shard_bytes, member.size)
+            if member.size >= PROTOBUF_LIMIT_BYTES:
+                add(Problem("shard_too_large", where, f"{human_bytes(member.size)}, over the 2 GiB protobuf limit",
+                            "re-package with smaller shards (`niva package --max-shard-mb 512`)"))
+                continue
+            payload = fobj.read() if fobj is not None else b""
+            try:
+                shard = parse_shard(payload)
+            except DecodeError as exc:
+                add(Problem("shard_parse", where, f"not a SimAgentsChallengeSubmission ({exc})", REPACKAGE))
+                continue
+            if shard.submission_type != shard.SIM_AGENTS_SUBMISSION:
+                add(Problem("submission_type", where, "submission_type is not SIM_AGENTS_SUBMISSION", REPACKAGE))
+            meta = metadata_from_proto(shard)
+            if first_meta is None:
+                first_meta, first_shard = meta, base
+                report.problems.extend(metadata_problems(meta, where, allow_placeholders))
+            else:
+                differ = sorted(k for k in meta if meta[k] != first_meta[k])
+                if differ:
+                    add(Problem("metadata_inconsistent", where, f"metadata {differ} differ from {first_shard}",
+                                "every shard must carry the same metadata: " + REPACKAGE))
+            for sr in shard.scenario_rollouts:
+                sid = sr.scenario_id
+                report.num_scenarios += 1
+                bar.update(1)
+                if sid in seen:
+                    add(Problem("scenario_duplicate", f"{where} scenario {sid}", f"also in shard {seen[sid]}",
+                                "each scenario must appear once: remove the duplicate rollout file, "
+                                + REPACKAGE))
                     continue
-                if not member.isfile():
-                    add(Problem("shard_not_file", where, "archive member is a link or device, not a file",
-                                REPACKAGE))
-                    continue
-                base = os.path.basename(member.name)
-                if "/" in member.name.strip("./") or not SERVER_SHARD_NAME.match(base) or not SHARD_NAME.match(base):
-                    add(Problem("shard_name", where,
-                                "name must be at the archive root and match *.binproto-NNNNN-of-NNNNN",
-                                "rename to submission.binproto-00000-of-000NN (or " + REPACKAGE + ")"))
-                shard_names.append(base)
-                report.num_shards += 1
-                report.uncompressed_bytes += member.size
-                report.largest_shard_bytes = max(report.largest_shard_bytes, member.size)
-                if member.size >= PROTOBUF_LIMIT_BYTES:
-                    add(Problem("shard_too_large", where, f"{human_bytes(member.size)}, over the 2 GiB protobuf limit",
-                                "re-package with smaller shards (`niva package --max-shard-mb 512`)"))
-                    continue
-                fobj = tar.extractfile(member)
-                payload = fobj.read() if fobj is not None else b""
-                try:
-                    shard = parse_shard(payload)
-                except DecodeError as exc:
-                    add(Problem("shard_parse", where, f"not a SimAgentsChallengeSubmission ({exc})", REPACKAGE))
-                    continue
-                if shard.submission_type != shard.SIM_AGENTS_SUBMISSION:
-                    add(Problem("submission_type", where, "submission_type is not SIM_AGENTS_SUBMISSION", REPACKAGE))
-                meta = metadata_from_proto(shard)
-                if first_meta is None:
-                    first_meta, first_shard = meta, base
-                    report.problems.extend(metadata_problems(meta, where, allow_placeholders))
-                else:
-                    differ = sorted(k for k in meta if meta[k] != first_meta[k])
-                    if differ:
-                        add(Problem("metadata_inconsistent", where, f"metadata {differ} differ from {first_shard}",
-                                    "every shard must carry the same metadata: " + REPACKAGE))
-                for sr in shard.scenario_rollouts:
-                    sid = sr.scenario_id
-                    report.num_scenarios += 1
-                    bar.update(1)
-                    if sid in seen:
-                        add(Problem("scenario_duplicate", f"{where} scenario {sid}", f"also in shard {seen[sid]}",
-                                    "each scenario must appear once: remove the duplicate rollout file, "
-                                    + REPACKAGE))
+                seen[sid] = base
+                ids = None
+                if expected is not None:
+                    if sid not in expected:
+                        add(Problem("scenario_unknown", f"{where} scenario {sid}",
+                                    "not a scenario of the given test data",
+                                    "rollouts from another split or data set? delete them and re-package"))
                         continue
-                    seen[sid] = base
-                    ids = None
-                    if expected is not None:
-                        if sid not in expected:
-                            add(Problem("scenario_unknown", f"{where} scenario {sid}",
-                                        "not a scenario of the given test data",
-                                        "rollouts from another split or data set? delete them and re-package"))
-                            continue
-                        ids = expected[sid][0]
-                    found = check_scenario_rollouts(sr, ids, where, SUBMISSION_ROLLOUTS)
-                    report.problems.extend(found)
-                    if not found and expected is not None:
-                        try:
-                            submission_specs.validate_scenario_rollouts(sr, expected[sid][1])
-                        except ValueError as exc:
-                            add(Problem("official_check", f"{where} scenario {sid}", str(exc),
-                                        "re-run `niva rollout` for this scenario and re-package"))
-    except (tarfile.ReadError, EOFError, zlib.error, OSError) as exc:
-        add(Problem("archive_truncated", str(archive), f"the archive cannot be read to the end ({exc})",
-                    "it is truncated or corrupt (interrupted copy?): " + REPACKAGE + " or copy it again"))
+                    ids = expected[sid][0]
+                found = check_scenario_rollouts(sr, ids, where, SUBMISSION_ROLLOUTS)
+                report.problems.extend(found)
+                if not found and expected is not None:
+                    try:
+                        submission_specs.validate_scenario_rollouts(sr, expected[sid][1])
+                    except ValueError as exc:
+                        add(Problem("official_check", f"{where} scenario {sid}", str(exc),
+                                    "re-run `niva rollout` for this scenario and re-package"))
+    except PermissionError:
+        raise  # cannot be read at all: the CLI's one-line error, not a defect of the archive
+    except (EOFError, tarfile.ReadError, gzip.BadGzipFile, zlib.error, OSError) as exc:
+        add(_damage_problem(archive, exc))
     finally:
         bar.close()
 
@@ -224,6 +230,22 @@ def validate_archive(archive: str | os.PathLike, data: str | os.PathLike | Itera
         add(Problem("no_data", str(archive), "no --data given: coverage and object ids were not checked",
                     "pass --data TEST_GLOB (the testing split's shards)", "warning"))
     return report
+
+
+def _damage_problem(archive: Path, exc: BaseException) -> Problem:
+    """A gzip/tar stream that breaks off (``archive_truncated``) or fails its checks (``archive_corrupt``)."""
+    if isinstance(exc, EOFError) or "unexpected end of data" in str(exc):
+        return Problem("archive_truncated", str(archive),
+                       f"the archive ends before its gzip end marker and trailer ({exc})",
+                       "the file is cut short (an interrupted download, copy or `niva package`; `gzip -t` "
+                       "reports it too): copy it again or " + REPACKAGE)
+    if isinstance(exc, tarfile.ReadError):  # the gzip layer was fine so far: what it holds is no (intact) tar
+        return Problem("archive_corrupt", str(archive), f"the gzip data is not a readable tar ({exc})",
+                       "copy it again or " + REPACKAGE + " (the server takes a tar.gz of shards, not a gzipped "
+                       ".binproto)")
+    return Problem("archive_corrupt", str(archive), f"the compressed data is corrupt ({exc})",
+                   "the file was damaged after packaging (a bad copy or disk; `gzip -t` reports it too): "
+                   "copy it again or " + REPACKAGE)
 
 
 def _check_numbering(names: list[str], report: ValidationReport) -> None:

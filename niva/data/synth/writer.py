@@ -27,6 +27,7 @@ from niva.atomic import atomic_write_text, atomic_write_with
 from niva.data.synth.assemble import truncate_to_history
 from niva.data.synth.generate import GENERATOR_VERSION, TEMPLATE_WEIGHTS, TEMPLATES, generate_scenario
 from niva.data.tfrecord import write_records
+from niva.errors import NivaError
 
 SPLITS = ("training", "validation", "testing")
 HIDDEN_DIR = "testing_hidden"
@@ -43,7 +44,7 @@ PROFILES: dict[str, dict] = {
 }
 
 
-class ManifestMismatchError(ValueError):
+class ManifestMismatchError(ValueError, NivaError):
     """An output folder already holds a data set made with other parameters (resuming would mix two data sets)."""
 
 

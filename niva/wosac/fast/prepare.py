@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from niva.errors import NivaError
 
 N_STEPS = 91
 CURRENT = 10
@@ -24,7 +25,7 @@ _SURFACE_STREET = 2  # map_pb2.LaneCenter.TYPE_SURFACE_STREET
 BLOCK = 8  # segments per pruning block
 
 
-class FastInputError(ValueError):
+class FastInputError(ValueError, NivaError):
     """A scenario or its rollouts cannot be scored (names the scenario and the offending field)."""
 
 
