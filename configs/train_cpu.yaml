@@ -7,6 +7,7 @@ leader_features: true
 lane_features: true
 sample_noise: fresh
 sample_safety_gap: 2.0
+sample_road_guard: true
 finetune_steps: 300
 finetune_candidates: 8
 finetune_lr: 0.0002

@@ -13,3 +13,4 @@ leader_features: false
 lane_features: false
 finetune_steps: 0
 sample_safety_gap: 0.0
+sample_road_guard: false

@@ -173,6 +173,7 @@ def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
 
 LANE_FEATURE_DIM = 4
 LANE_TOKEN_TYPES = (1, 2, 3, 4)  # map token types of lane centres (MapType.LANE + subtype)
+ROAD_EDGE_TOKEN_TYPES = tuple(_TYPE_OFFSET[MapType.ROAD_EDGE] + k for k in range(_SUBTYPE_COUNT[MapType.ROAD_EDGE]))
 
 
 def lane_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> torch.Tensor:
@@ -181,6 +182,14 @@ def lane_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> torch.Tensor:
     for t in LANE_TOKEN_TYPES:
         lane |= map_type == t
     return lane & map_mask
+
+
+def road_edge_token_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> torch.Tensor:
+    """bool [B,M]: the map tokens that are road edges (the sampler's road-keeping rule, ``niva.sim.road_guard``)."""
+    edge = torch.zeros_like(map_mask)
+    for t in ROAD_EDGE_TOKEN_TYPES:
+        edge |= map_type == t
+    return edge & map_mask
 
 
 def lane_features(pose: torch.Tensor, valid: torch.Tensor, map_pose: torch.Tensor, lanes: torch.Tensor) -> torch.Tensor:

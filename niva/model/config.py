@@ -20,7 +20,8 @@ from niva.errors import NivaError
 
 # The sampling defaults a checkpoint carries: read at sampling time only, so they never change the trained function
 # (a resume may change them; the config fingerprint leaves them out).
-SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap"})
+SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
+                             "sample_road_guard"})
 
 
 
@@ -98,6 +99,9 @@ class NivaConfig:
     # [choice beyond the paper] kinematic space: cap a vehicle's step to keep this bumper gap (m) to its leader;
     # 0 = off (the learned model alone). A rule, not learned: measured as a lever.
     sample_safety_gap: float = 0.0
+    # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further off the road than it is
+    # (niva.sim.road_guard). A rule, not learned: measured as a lever; False = the learned model alone.
+    sample_road_guard: bool = False
 
     # ---------------------------------------------------------------- training (variational EM)
     estep_use_prior: bool = False  # [choice] q(z) = softmax(loglik) as the spec; True adds log pi.
@@ -209,6 +213,7 @@ CPU_PROFILE: dict[str, Any] = dict(
     lane_features=True,
     sample_noise="fresh",
     sample_safety_gap=2.0,
+    sample_road_guard=True,
     finetune_steps=300,
     finetune_candidates=8,
     finetune_lr=2e-4,

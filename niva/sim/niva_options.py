@@ -7,7 +7,8 @@ import argparse
 
 from niva.argtypes import non_negative
 
-_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "intention",
+_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "road_guard",
+            "intention",
             "aggressiveness", "style_direction")
 
 
@@ -27,6 +28,9 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--safety-gap", type=float, default=None, metavar="M",
                    help="kinematic-space checkpoints: cap vehicle steps to keep M metres to the leader (0 = off; "
                         "default: the checkpoint's sample_safety_gap)")
+    g.add_argument("--road-guard", choices=("true", "false"), default=None,
+                   help="vehicle/cyclist steps never take the box further off the road (niva.sim.road_guard; "
+                        "default: the checkpoint's sample_road_guard)")
     g.add_argument("--intention", default=None, metavar="K|ID=K,...",
                    help="fix the intention index for every agent (K) or per object id (ID=K,...)")
     g.add_argument("--aggressiveness", default=None, metavar="S|ID=S,...",

@@ -116,7 +116,7 @@ class NivaPolicy(Policy):
     def __init__(self, checkpoint: str | os.PathLike | None = None, model=None, n_map: int | None = None,
                  n_agent: int | None = None, device: str | None = "cpu", noise: str | None = None, cached: bool = True,
                  noise_scale: float | None = None, constraints: bool | None = None,
-                 safety_gap: float | None = None, intention: str | int | None = None, aggressiveness: str | float | None = None,
+                 safety_gap: float | None = None, road_guard: bool | str | None = None, intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
         if model is None:
@@ -130,6 +130,7 @@ class NivaPolicy(Policy):
                                       n_agent=n_agent, rows_per_call=rows_per_call,
                                       constraints=cfg.sample_constraints if constraints is None else _flag(constraints),
                                       safety_gap=float(cfg.sample_safety_gap if safety_gap is None else safety_gap),
+                                      road_guard=cfg.sample_road_guard if road_guard is None else _flag(road_guard),
                                       noise_scale=float(cfg.sample_temperature if noise_scale is None else noise_scale))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
@@ -209,7 +210,8 @@ class NivaPolicy(Policy):
         opt = self.options
         out = {**super().describe(), "checkpoint": self.checkpoint, "device": str(self.device), "noise": opt.noise,
                "cached": opt.cached, "rows_per_call": opt.rows_per_call, "noise_scale": opt.noise_scale,
-               "constraints": opt.constraints, "safety_gap": opt.safety_gap, "action_space": cfg.action_space,
+               "constraints": opt.constraints, "safety_gap": opt.safety_gap,
+               "road_guard": opt.road_guard, "action_space": cfg.action_space,
                "intention_prior": cfg.intention_prior,
                "n_map": opt.n_map or cfg.n_map, "n_agent": opt.n_agent or cfg.n_agent}
         if self.intention:

@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 from niva.data.features import NivaBatch, nearest_leader, take_agents
-from niva.model.actions import actions_to_world, cap_to_gap, world_to_actions
+from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, world_to_actions
+from niva.sim.road_guard import EdgeSegments, keep_on_road, road_edge_segments
 
 NoiseMode = Literal["fixed", "fresh"]
 
@@ -63,6 +64,9 @@ class SamplerOptions:
     # its corridor (as it stood after the last step, the leader advancing by its own last step) stays at least this
     # many metres; 0 = off (the model alone). A rule on top of the learned model - see README "Levers".
     safety_gap: float = 0.0
+    # vehicles' / cyclists' steps never take their box further off the road than it is (niva.sim.road_guard); a
+    # rule on top of the learned model like the safety gap, off = the model alone.
+    road_guard: bool = False
     # Scene-rollout rows per network call (None = all B*R rows at once). On a GPU one call is fastest; on a CPU the
     # map attention of 32 rollouts x N agents x n_map neighbours spills the caches and smaller chunks are faster
     # (see `auto_rows_per_call`). Chunking never changes the result beyond float round-off.
@@ -211,6 +215,7 @@ class SamplerState:
     full_pose: torch.Tensor | None = None  # [B*R, N, 4] every agent's pose at the current step (non-simulated stay)
     full_draws: Draws | None = None  # the draws for all N agents (what a SampleResult reports)
     full_simulated: torch.Tensor | None = None  # [B*R, N]
+    road_edges: EdgeSegments | None = None  # road-edge segments of the rows (niva.sim.road_guard), on first use
 
 
 def _repeat_rows(x: torch.Tensor, R: int) -> torch.Tensor:
@@ -372,6 +377,12 @@ class ClosedLoopSampler:
         action = model.decode_action(o, types, state.last_dx, constrain=model.kinematic_space or opt.constraints)
         if model.kinematic_space and opt.safety_gap > 0:
             action = self._keep_gap(state, action)
+        if opt.road_guard:
+            if state.road_edges is None:
+                scenes = _rows(state.batch, slice(None, None, R))  # rows are scene-major: one per scene
+                state = dataclasses.replace(state, road_edges=road_edge_segments(scenes).repeat_rows(R))
+            apply = is_kinematic(types) & state.simulated
+            action = keep_on_road(state.last_pose, action, state.batch.size, apply, state.road_edges)
         if state.conditioning is not None and bool(state.conditioning.mask[:, :, k].any()):
             obs_pose = state.conditioning.pose[:, :, k]
             obs_action, _ = world_to_actions(torch.stack([state.last_pose, obs_pose], dim=2))

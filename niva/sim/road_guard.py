@@ -1,0 +1,216 @@
+"""The sampler's optional road-keeping rule: a vehicle's step never takes its box further off the road.
+
+Why: in closed loop a small heading error of the learned model compounds into a drift across the road edge (the
+eval-val diagnosis: 17.6 % of simulated vehicle steps have no lane running their way, against 1.1 % in the log),
+and leaving the road is the one failure a simulator user cannot accept whatever the score. Like the safety gap
+(``niva.model.actions.cap_to_gap``) this is a rule on top of the learned model, off by default and measured on its
+own (README "Levers"); it is on in the CPU profile, and ``--road-guard false`` gives the model alone.
+
+The rule, per kinematic agent (vehicles, cyclists) and step: the signed distance of the box's most off-road corner
+to the road edges (negative = on the road; WOMD road edges have the road on their left, as the official
+``distance_to_road_edge``) is computed for the sampled step. Where it exceeds ``max(distance now, 0) + tolerance``
+the step is replaced by the cheapest of a small grid of alternatives (heading change nudged by up to 0.25 rad, then
+the step shortened, then standing still) that keeps the box no further off the road than it is; if none does, by
+the one that leaves it least far off. Road edges are the scene's road-edge map tokens (the nearest
+``max_map_tokens`` of the scene), and the distance is a 2D check on the model's own map tokens, not the metric: ``niva.wosac.fast.map_features.distance_to_road_edge``
+is the exact port of the official feature (z-aware segment choice, the full map), a layer above and 50x the work
+per step; here only the side rule at vertices is shared with it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from niva.data.features import MAP_COORD_SCALE, NivaBatch, road_edge_token_mask
+
+# heading nudges (rad) and step scales tried, cheapest first by ``_COST``
+_NUDGES = (0.0, 0.03, -0.03, 0.06, -0.06, 0.12, -0.12, 0.25, -0.25)
+_SCALES = (1.0, 0.7, 0.4, 0.0)
+TOLERANCE = 0.05  # m: tracker-scale slack before the rule acts
+NEAREST_SEGMENTS = 16  # road-edge segments (~1 m each) kept per agent and step: they cover its box and its step
+
+
+class EdgeSegments(NamedTuple):
+    """Road-edge segments per row, each with its neighbours on the polyline (for the sign at a vertex, as the
+    official ``distance_to_road_edge``): start/end [R,S,2], valid [R,S], prev_start / next_end [R,S,2] (the previous
+    segment's start, the next one's end; their own start/end are this one's end points), has_prev / has_next [R,S]."""
+
+    start: torch.Tensor
+    end: torch.Tensor
+    valid: torch.Tensor
+    prev_start: torch.Tensor
+    next_end: torch.Tensor
+    has_prev: torch.Tensor
+    has_next: torch.Tensor
+
+    def rows(self, index) -> "EdgeSegments":
+        return EdgeSegments(*(x[index] for x in self))
+
+    def repeat_rows(self, r: int) -> "EdgeSegments":
+        return EdgeSegments(*(x.repeat_interleave(r, dim=0) for x in self))
+
+
+def road_edge_segments(batch: NivaBatch) -> EdgeSegments:
+    """Road-edge segments of each scene of ``batch`` in the model frame (from its road-edge map tokens)."""
+    B, M, _ = batch.map_pose.shape
+    P = (batch.map_feat.shape[-1] - 1) // 2
+    local = batch.map_feat[..., : 2 * P].reshape(B, M, P, 2) * MAP_COORD_SCALE
+    c, s = torch.cos(batch.map_pose[..., 2])[..., None], torch.sin(batch.map_pose[..., 2])[..., None]
+    px = batch.map_pose[..., 0, None] + c * local[..., 0] - s * local[..., 1]
+    py = batch.map_pose[..., 1, None] + s * local[..., 0] + c * local[..., 1]
+    pts = torch.stack([px, py], dim=-1)  # [B,M,P,2]
+    start, end = pts[:, :, :-1].reshape(B, -1, 2), pts[:, :, 1:].reshape(B, -1, 2)
+    edge = road_edge_token_mask(batch.map_type, batch.map_mask)[:, :, None].expand(B, M, P - 1).reshape(B, -1)
+    valid = edge & ((end - start).norm(dim=-1) > 1e-3)  # token padding repeats its last point
+    # keep only the road-edge segments (most map tokens are lanes and lines): [B, S_max]
+    S = max(int(valid.sum(-1).max()), 1)
+    order = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[:, :S]
+    take = order[..., None].expand(-1, -1, 2)
+    start, end, valid = start.gather(1, take), end.gather(1, take), valid.gather(1, order)
+    # neighbours on the polyline: the segment that ends where this one starts (and starts where it ends); tokens
+    # of one polyline share their end points
+    join = (end[:, :, None] - start[:, None]).norm(dim=-1) < 1e-3  # [B,S(j ends),S(i starts)]
+    join &= valid[:, :, None] & valid[:, None]
+    join &= ~torch.eye(S, dtype=torch.bool, device=join.device)
+    has_prev, prev = join.any(1), join.float().argmax(1)  # prev[i]: j with end[j] == start[i]
+    has_next, nxt = join.any(2), join.float().argmax(2)  # next[j]: i with start[i] == end[j]
+    prev_start = start.gather(1, prev[..., None].expand(-1, -1, 2))
+    next_end = end.gather(1, nxt[..., None].expand(-1, -1, 2))
+    return EdgeSegments(start, end, valid, prev_start, next_end, has_prev, has_next)
+
+
+def segments_from_polylines(polylines: list[torch.Tensor]) -> EdgeSegments:
+    """One row of :class:`EdgeSegments` from road-edge polylines [L,2] in any frame (tests, world-frame checks)."""
+    start = torch.cat([p[:-1] for p in polylines])[None].float()
+    end = torch.cat([p[1:] for p in polylines])[None].float()
+    S = start.shape[1]
+    first = torch.zeros(S, dtype=torch.bool)
+    last = torch.zeros(S, dtype=torch.bool)
+    at = 0
+    for p in polylines:
+        first[at] = True
+        at += len(p) - 1
+        last[at - 1] = True
+    prev = torch.arange(S) - 1
+    nxt = torch.arange(S) + 1
+    return EdgeSegments(start, end, torch.ones(1, S, dtype=torch.bool), start[:, prev.clamp(min=0)],
+                        end[:, nxt.clamp(max=S - 1)], ~first[None], ~last[None])
+
+
+def box_corners(pose: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """Corners [..., 4, 2] of boxes at ``pose`` [..., 4] (x, y, z, heading) of ``size`` [..., >=2] (length, width)."""
+    hl, hw = size[..., 0, None] * 0.5, size[..., 1, None] * 0.5
+    sx = torch.tensor([1.0, -1.0, -1.0, 1.0], device=pose.device, dtype=pose.dtype)
+    sy = torch.tensor([1.0, 1.0, -1.0, -1.0], device=pose.device, dtype=pose.dtype)
+    dx, dy = sx * hl, sy * hw
+    c, s = torch.cos(pose[..., 3, None]), torch.sin(pose[..., 3, None])
+    return torch.stack([pose[..., 0, None] + c * dx - s * dy, pose[..., 1, None] + s * dx + c * dy], dim=-1)
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _projection(points: torch.Tensor, start: torch.Tensor, end: torch.Tensor):
+    """points [R,Q,2] against segments [R,S,2] -> (unclamped projection parameter, distance) [R,Q,S]."""
+    e = (end - start)[:, None]
+    p = points[:, :, None] - start[:, None]
+    raw = (p * e).sum(-1) / (e * e).sum(-1).clamp(min=1e-9)
+    return raw, (p - raw.clamp(0.0, 1.0)[..., None] * e).norm(dim=-1)
+
+
+def signed_edge_distance(points: torch.Tensor, segs: EdgeSegments) -> torch.Tensor:
+    """Signed distance of ``points`` [R,Q,2] to the nearest valid segment of their row: positive right of it (off
+    the road). At a vertex the side is decided from both segments and the corner's convexity, as the official
+    code does. Rows without a segment give -inf (nothing to leave)."""
+    raw, d = _projection(points, segs.start, segs.end)
+    j = d.masked_fill(~segs.valid[:, None], float("inf")).argmin(-1, keepdim=True)  # [R,Q,1]
+    Q = points.shape[1]
+
+    def pick(x: torch.Tensor) -> torch.Tensor:  # [R,S,...] -> the chosen segment's value per point [R,Q,...]
+        if x.dim() == 2:
+            return x.gather(1, j[..., 0])
+        return x.gather(1, j.expand(-1, Q, x.shape[-1]))
+
+    s, e, ps, ne = pick(segs.start), pick(segs.end), pick(segs.prev_start), pick(segs.next_end)
+    t, dist = raw.gather(-1, j)[..., 0], d.gather(-1, j)[..., 0]
+    n = torch.sign(_cross(points - s, e - s))
+    n_prior = torch.sign(_cross(points - ps, s - ps))
+    n_next = torch.sign(_cross(points - e, ne - e))
+    before = torch.where(_cross(s - ps, e - s) > 0, torch.maximum(n, n_prior), torch.minimum(n, n_prior))
+    after = torch.where(_cross(e - s, ne - e) > 0, torch.maximum(n, n_next), torch.minimum(n, n_next))
+    sign = torch.where((t < 0) & pick(segs.has_prev), before, torch.where((t > 1) & pick(segs.has_next), after, n))
+    out = sign * dist
+    return torch.where(segs.valid.any(-1, keepdim=True), out, torch.full_like(out, float("-inf")))
+
+
+def _box_offroad(pose: torch.Tensor, size: torch.Tensor, segs: EdgeSegments) -> torch.Tensor:
+    """Poses [R,...,4] (sizes [R,...,2]) -> the most off-road corner's signed distance [R,...] (segments per row R)."""
+    corners = box_corners(pose, size)  # [R,...,4,2]
+    R = corners.shape[0]
+    d = signed_edge_distance(corners.reshape(R, -1, 2), segs)
+    return d.reshape(corners.shape[:-1]).amax(-1)
+
+
+def nearest_segments(points: torch.Tensor, segs: EdgeSegments, k: int) -> EdgeSegments:
+    """The ``k`` segments nearest each point [R,Q,2] (unsigned distance), as rows [R*Q, k, ...]."""
+    _, d = _projection(points, segs.start, segs.end)
+    d = d.masked_fill(~segs.valid[:, None], float("inf"))
+    idx = d.topk(min(k, d.shape[-1]), dim=-1, largest=False).indices  # [R,Q,k]
+    rows = torch.arange(points.shape[0], device=points.device)[:, None, None]
+    return EdgeSegments(*(x[rows, idx].flatten(0, 1) for x in segs))
+
+
+def _with_step(action: torch.Tensor, dh: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Actions [...,4] with heading change ``dh`` and the longitudinal step scaled (no-slip ``dy`` recomputed)."""
+    dx = action[..., 0] * scale
+    dx, dh = torch.broadcast_tensors(dx, dh)
+    return torch.stack([dx, dx * torch.tan(0.5 * dh), action[..., 2].expand_as(dx), dh], dim=-1)
+
+
+def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tensor, apply: torch.Tensor,
+                 segs, tolerance: float = TOLERANCE) -> torch.Tensor:
+    """The actions [R,N,4] with every ``apply`` [R,N] agent's step that would take its box further off the road
+    replaced by the cheapest alternative that does not (see the module doc). ``segs``: :func:`road_edge_segments`
+    rows matching ``last_pose`` [R,N,4].
+
+    Cost: one centre-to-edge distance per agent; the box corners are only checked for agents whose centre is within
+    reach of an edge this step (half the box diagonal + the step + the tolerance)."""
+    from niva.model.actions import actions_to_world
+
+    if not bool(apply.any()) or not bool(segs.valid.any()):
+        return action
+    size = size[..., :2]
+    R, N = apply.shape
+    local = nearest_segments(last_pose[..., :2], segs, NEAREST_SEGMENTS)  # rows R*N
+    centre = signed_edge_distance(last_pose[..., :2].reshape(-1, 1, 2), local).reshape(R, N)
+    reach = 0.5 * size.norm(dim=-1) + action[..., :2].norm(dim=-1) + tolerance
+    near = apply & (centre.abs() <= reach)
+    if not bool(near.any()):
+        return action
+    r, n = near.nonzero(as_tuple=True)
+    rows = local.rows(r * N + n)  # each checked agent's nearest segments [F,k,...]
+    a, lp, sz = action[r, n], last_pose[r, n], size[r, n]  # [F,4], [F,4], [F,2]
+    both = torch.stack([lp, actions_to_world(lp, a)], dim=1)  # [F,2,4]
+    d = _box_offroad(both, sz[:, None].expand(-1, 2, -1), rows)  # [F,2]
+    allowed = d[:, 0].clamp(min=0.0) + tolerance
+    bad = d[:, 1] > allowed
+    if not bool(bad.any()):
+        return action
+    f = bad.nonzero(as_tuple=True)[0]
+    nudges = torch.tensor(_NUDGES, device=action.device, dtype=action.dtype)
+    scales = torch.tensor(_SCALES, device=action.device, dtype=action.dtype)
+    nud, sca = (g.reshape(-1) for g in torch.meshgrid(nudges, scales, indexing="ij"))  # [C]
+    cost = nud.abs() / 0.03 + (1.0 - sca) * 4.0
+    dh = torch.cat([a[f][:, None, 3] + nud, torch.zeros_like(a[f][:, None, 3])], dim=1)  # + standing still
+    cost = torch.cat([cost, cost.new_full((1,), 100.0)])
+    cand = _with_step(a[f][:, None], dh, torch.cat([sca, sca.new_zeros(1)]))  # [F',C+1,4]
+    cand_pose = actions_to_world(lp[f][:, None], cand)
+    dc = _box_offroad(cand_pose, sz[f][:, None].expand(-1, cand.shape[1], -1), rows.rows(f))
+    score = torch.where(dc <= allowed[f][:, None], cost, 1e6 + dc)  # allowed: cheapest; none: least far off
+    best = score.argmin(-1)
+    out = action.clone()
+    out[r[f], n[f]] = cand[torch.arange(len(f), device=action.device), best]
+    return out

@@ -1,0 +1,95 @@
+"""The sampler's road-keeping rule (``niva.sim.road_guard``): signed distances, the guard itself, and its wiring.
+
+The rule must never take a vehicle's box further off the road, leave steps that stay on the road untouched, and
+be off by default (the learned model alone).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from data_fixtures import full_scenario
+from model_fixtures import tiny_config
+from niva.data.features import collate, scene_features
+from niva.data.scenario import scenario_from_proto
+from niva.model.actions import actions_to_world
+from niva.model.config import NivaConfig
+from niva.sim.road_guard import (_box_offroad, keep_on_road, road_edge_segments, segments_from_polylines,
+                                 signed_edge_distance)
+from niva.sim.sampler import SamplerOptions
+
+# one straight edge along +x at y = 0: the road is on its left (y > 0), as WOMD orients road edges
+EDGE = segments_from_polylines([torch.tensor([[-50.0, 0.0], [0.0, 0.0], [50.0, 0.0]])])
+SIZE = torch.tensor([[[4.0, 2.0, 1.5]]])
+
+
+def test_signed_distance_is_negative_on_the_road():
+    pts = torch.tensor([[[3.0, 1.0], [3.0, -2.0], [0.0, 0.5]]])
+    d = signed_edge_distance(pts, EDGE)
+    assert torch.allclose(d, torch.tensor([[-1.0, 2.0, -0.5]]))
+
+
+def test_no_segment_means_nothing_to_leave():
+    none = EDGE._replace(valid=torch.zeros_like(EDGE.valid))
+    d = signed_edge_distance(torch.zeros(1, 2, 2), none)
+    assert torch.isinf(d).all() and (d < 0).all()
+
+
+def test_the_side_at_a_corner_follows_its_convexity():
+    # a road turning left around a convex corner at (0, 0): edge (-50,0) -> (0,0) -> (0,50), road on the left
+    corner = segments_from_polylines([torch.tensor([[-50.0, 0.0], [0.0, 0.0], [0.0, 50.0]])])
+    inside, outside = torch.tensor([[[-1.0, 1.0]]]), torch.tensor([[[1.0, -1.0]]])
+    assert signed_edge_distance(inside, corner).item() < 0
+    assert signed_edge_distance(outside, corner).item() > 0
+    # beyond the vertex, where only the corner point is nearest: still decided by the corner, not one segment
+    assert signed_edge_distance(torch.tensor([[[2.0, -0.5]]]), corner).item() > 0
+
+
+def _pose(y: float, heading: float) -> torch.Tensor:
+    return torch.tensor([[[0.0, y, 0.0, heading]]])
+
+
+def test_a_step_across_the_edge_is_replaced_by_one_that_stays_on():
+    last = _pose(2.0, -0.6)  # 2 m left of the edge, heading towards it
+    action = torch.tensor([[[2.5, 0.0, 0.0, -0.05]]])
+    before = _box_offroad(actions_to_world(last, action), SIZE[..., :2], EDGE)
+    assert before.item() > 0.05  # the sampled step would put a corner off the road
+    out = keep_on_road(last, action, SIZE, torch.tensor([[True]]), EDGE)
+    after = _box_offroad(actions_to_world(last, out), SIZE[..., :2], EDGE)
+    now = _box_offroad(last, SIZE[..., :2], EDGE)
+    assert after.item() <= max(now.item(), 0.0) + 0.05
+    assert not torch.equal(out, action)
+    assert math.isclose(out[0, 0, 1].item(), out[0, 0, 0].item() * math.tan(0.5 * out[0, 0, 3].item()), rel_tol=1e-5)
+
+
+def test_steps_that_stay_on_the_road_and_unguarded_agents_are_untouched():
+    last = torch.cat([_pose(6.0, 0.0), _pose(2.0, -0.6)], dim=1)  # far inside; heading off but not guarded
+    action = torch.tensor([[[2.0, 0.0, 0.0, 0.01], [2.5, 0.0, 0.0, -0.05]]])
+    size = SIZE.expand(1, 2, 3)
+    out = keep_on_road(last, action, size, torch.tensor([[True, False]]), EDGE)
+    assert torch.equal(out, action)
+
+
+def test_road_edges_of_a_scene_in_the_model_frame():
+    arr = scenario_from_proto(full_scenario())
+    cfg = tiny_config()
+    batch = collate([scene_features(arr, cfg)])
+    segs = road_edge_segments(batch)
+    assert segs.valid.any()
+    length = (segs.end - segs.start).norm(dim=-1)[segs.valid].sum().item()
+    assert abs(length - 30.0) < 1.0  # the fixture's one 30 m road edge, and nothing else
+    # every logged vehicle of the fixture drives on its lanes, i.e. left of the edge
+    on = batch.valid[:, :, 10] & (batch.agent_type == 1)
+    assert int(segs.has_prev.sum()) == int(segs.valid.sum()) - 1  # one polyline: every segment but the first
+    d = _box_offroad(batch.pose[:, :, 10], batch.size[..., :2], segs)
+    assert (d[on] < 0).all()
+
+
+def test_off_by_default_and_a_sampling_field():
+    assert SamplerOptions().road_guard is False
+    assert NivaConfig().sample_road_guard is False
+    from niva.model.config import SAMPLING_FIELDS
+
+    assert "sample_road_guard" in SAMPLING_FIELDS  # changing it never changes the trained function's fingerprint
