@@ -24,6 +24,12 @@ ENGINE ?=
 OUT ?=
 CHECKPOINT ?=
 PROFILE ?= quick
+# Executor (README "Running on a cluster"): EXECUTOR=dask SCHEDULER=tcp://host:8786 (or local:N); RESOURCES=GPU=1
+# for the rollout tasks, SCORING_RESOURCES=CPU=1 for the scoring tasks.
+EXECUTOR ?= local
+SCHEDULER ?=
+RESOURCES ?=
+SCORING_RESOURCES ?=
 
 .PHONY: help setup test data eval-val submit-test train bench-rollout bench-metrics bench-synth \
         ablation-neighbors ablation-data-ratio ablation-blocks ablations clean
@@ -40,8 +46,11 @@ help:
 	@echo "  make bench-metrics    fast vs official metric engine benchmark -> reports/bench/metrics.json"
 	@echo "  make bench-synth      synthetic data plausibility (official features on the log) -> reports/bench/synth_plausibility.json"
 	@echo "  make ablation-neighbors | ablation-data-ratio | ablation-blocks | ablations"
+	@echo "  make bench-scale      executor scaling: local vs Dask 1 / 2 workers + a 44,920-scenario projection -> reports/bench/scale.json (QUICK=1: smoke run)"
+	@echo "  make control-study    intention / style control vs the synthetic ground truth -> reports/control/ (QUICK=1: smoke run)"
 	@echo "Variables: WOMD=DIR POLICIES=a,b POLICY=name CONFIG=2024|2025|path ROLLOUTS=32 WORKERS=n"
 	@echo "           MAX_SCENARIOS=n ENGINE=official|fast|both OUT=DIR CHECKPOINT=path PROFILE=quick|paper"
+	@echo "           EXECUTOR=local|dask SCHEDULER=tcp://host:8786|local:N RESOURCES=GPU=1 SCORING_RESOURCES=CPU=1"
 
 $(STAMP): requirements.txt pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -58,9 +67,12 @@ test: $(STAMP)
 	$(PY) -m pytest -q tests
 
 # Optional arguments shared by the jobs; empty variables add nothing.
+EXEC_ARGS = --executor $(EXECUTOR) $(if $(SCHEDULER),--scheduler $(SCHEDULER)) \
+            $(if $(RESOURCES),--resources $(RESOURCES)) $(if $(SCORING_RESOURCES),--scoring-resources $(SCORING_RESOURCES))
 JOB_ARGS = $(if $(WOMD),--womd $(WOMD)) --config $(CONFIG) \
            --rollouts $(ROLLOUTS) --workers $(WORKERS) $(if $(MAX_SCENARIOS),--max-scenarios $(MAX_SCENARIOS)) \
-           $(if $(ENGINE),--engine $(ENGINE)) $(if $(OUT),--out $(OUT)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+           $(if $(ENGINE),--engine $(ENGINE)) $(if $(OUT),--out $(OUT)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) \
+           $(EXEC_ARGS)
 
 data: $(STAMP)
 	$(NIVA) synth --out $(DATA) --profile default --workers $(WORKERS)
@@ -87,15 +99,28 @@ bench-synth: $(STAMP)
 	$(PY) bench/synth_plausibility.py $(if $(wildcard $(DATA)/validation),--data $(DATA)) --workers $(WORKERS)
 
 ablation-neighbors: $(STAMP)
-	$(NIVA) ablation bench/ablations/neighbors.yaml --profile $(PROFILE)
+	$(NIVA) ablation bench/ablations/neighbors.yaml --profile $(PROFILE) $(EXEC_ARGS)
 
 ablation-data-ratio: $(STAMP)
-	$(NIVA) ablation bench/ablations/data_ratio.yaml --profile $(PROFILE)
+	$(NIVA) ablation bench/ablations/data_ratio.yaml --profile $(PROFILE) $(EXEC_ARGS)
 
 ablation-blocks: $(STAMP)
-	$(NIVA) ablation bench/ablations/blocks.yaml --profile $(PROFILE)
+	$(NIVA) ablation bench/ablations/blocks.yaml --profile $(PROFILE) $(EXEC_ARGS)
 
 ablations: ablation-neighbors ablation-data-ratio ablation-blocks
+
+# Executor scaling (README "Running on a cluster"): local pools vs Dask local:1 / local:2 on WOMD-sized synthetic
+# scenes, one run, plus the projection model; QUICK=1 is a smoke run (-> reports/bench/scale-quick.json).
+.PHONY: bench-scale
+bench-scale: $(STAMP)
+	$(PY) bench/scale.py $(if $(QUICK),--quick) --workers $(WORKERS)
+
+# Controllability study (README "Controllability study"): resumable, cached under OUT/cache/. QUICK=1 is a smoke
+# run; MAX_SCENARIOS=n / CHECKPOINT=path / OUT=dir size or redirect it.
+.PHONY: control-study
+control-study: $(STAMP)
+	$(NIVA) control-study $(if $(QUICK),--quick) $(if $(MAX_SCENARIOS),--max-scenarios $(MAX_SCENARIOS)) \
+	  $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(OUT),--out $(OUT)) $(if $(WOMD),--data $(WOMD))
 
 clean:
 	rm -rf reports/eval-val submissions/*.tar.gz .pytest_cache

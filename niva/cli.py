@@ -35,6 +35,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "model-info": ("model_info_cmd", "Print NIVA's parameter count per module."),
     "train": ("train_cmd", "Train NIVA by variational EM (single process or torchrun)."),
     "ablation": ("ablation_cmd", "Run an ablation job spec from bench/ablations/ (resumable) and write its tables."),
+    "control-study": ("control_study_cmd", "Measure intention / style control against the synthetic ground truth "
+                      "(resumable) -> reports/control/."),
 }
 
 

@@ -250,7 +250,23 @@ def iter_indexed_records(
     verify: bool = True,
     on_corrupt: Callable[[CorruptRecordError], None] | None = None,
 ) -> Iterator[tuple[int, bytes]]:
-    """Yield ``(record index, payload)`` for every record of one TFRecord file (plain or GZIP), in order.
+    """Yield ``(record index, payload)`` for every record of one TFRecord file (plain or GZIP), in order
+    (:func:`iter_record_spans` without the offsets)."""
+    for index, _, payload in iter_record_spans(path, verify, on_corrupt):
+        yield index, payload
+
+
+def iter_record_spans(
+    path: str | os.PathLike,
+    verify: bool = True,
+    on_corrupt: Callable[[CorruptRecordError], None] | None = None,
+    start_offset: int = 0,
+    start_index: int = 0,
+) -> Iterator[tuple[int, int, bytes]]:
+    """Yield ``(record index, offset, payload)`` for every record of one TFRecord file (plain or GZIP), in order;
+    ``offset`` is where the record's header starts in the (uncompressed) record stream, for :func:`read_record_at`.
+    ``start_offset`` / ``start_index``: begin at the record whose header is at that offset of a plain file (from
+    :func:`scan_record_offsets`), numbering it ``start_index`` - a part of a shard without reading what precedes it.
 
     Without ``on_corrupt`` the first bad checksum or truncation raises :class:`CorruptRecordError`. With it, the
     error is passed to ``on_corrupt`` and reading goes on where the framing allows: a bad payload checksum skips
@@ -268,7 +284,12 @@ def iter_indexed_records(
         on_corrupt(err)
 
     with _Stream(path) as stream:
-        index = 0
+        index = int(start_index)
+        if start_offset:
+            if stream.compressed:
+                raise ValueError(f"{path}: a GZIP file cannot be read from byte {start_offset} (read it whole)")
+            stream._raw.seek(int(start_offset))
+            stream.offset = int(start_offset)
         while True:
             start = stream.offset
             try:
@@ -315,8 +336,66 @@ def iter_indexed_records(
                 report(index, f"unreadable {kind} ({exc}): the rest of the file is lost ({lost} bytes read of it)",
                        lost)
                 return
-            yield index, payload
+            yield index, start, payload
             index += 1
+
+
+def scan_record_offsets(path: str | os.PathLike) -> list[int] | None:
+    """Where every record of a plain TFRecord file starts, from its framing alone (each length and its checksum;
+    the payloads are skipped by seeking, so a 300-record WOMD shard costs 300 small reads): what lets a distributed
+    job split one shard into several tasks. None for a GZIP file (it cannot be seeked) or framing that is damaged or
+    cut short (the caller then treats the file whole, with the reader's usual corrupt-record rules)."""
+    offsets: list[int] = []
+    with open(path, "rb") as f:
+        if f.read(2) == _GZIP_MAGIC:
+            return None
+        size = os.fstat(f.fileno()).st_size
+        pos = 0
+        while pos < size:
+            f.seek(pos)
+            header = f.read(_HEADER)
+            if len(header) < _HEADER:
+                return None
+            length, length_crc = struct.unpack("<QI", header)
+            if masked_crc32c(header[:8]) != length_crc or pos + _HEADER + length + _FOOTER > size:
+                return None
+            offsets.append(pos)
+            pos += _HEADER + length + _FOOTER
+    return offsets
+
+
+def read_record_at(path: str | os.PathLike, offset: int, index: int = -1) -> bytes:
+    """The payload of the one record whose header starts at ``offset`` (as :func:`iter_record_spans` gave it),
+    with both checksums verified: how a distributed worker reads its few scenarios of a shard without reading the
+    records before them (a plain file seeks there; a GZIP file is inflated up to it). ``index`` only names the
+    record in a :class:`CorruptRecordError`."""
+    with _Stream(path) as stream:
+        if stream.compressed:
+            left = int(offset)
+            while left > 0:
+                skipped = len(stream.read(min(left, _PIECE)))
+                if not skipped:
+                    break
+                left -= skipped
+        else:
+            stream._raw.seek(int(offset))
+            stream.offset = int(offset)
+        if stream.offset != offset:
+            raise CorruptRecordError(path, index, f"the file ends before byte {offset} (it changed since it was read?)")
+        header = stream.read(_HEADER)
+        if len(header) < _HEADER:
+            raise CorruptRecordError(path, index, f"truncated header at byte {offset}")
+        length, length_crc = struct.unpack("<QI", header)
+        if masked_crc32c(header[:8]) != length_crc:
+            raise CorruptRecordError(path, index, f"length checksum mismatch at byte {offset} (the file changed "
+                                                  "since it was read?)")
+        payload = stream.read(length)
+        footer = stream.read(_FOOTER)
+        if len(payload) < length or len(footer) < _FOOTER:
+            raise CorruptRecordError(path, index, f"truncated record at byte {offset}")
+        if masked_crc32c(payload) != struct.unpack("<I", footer)[0]:
+            raise CorruptRecordError(path, index, "payload checksum mismatch")
+        return payload
 
 
 def iter_records(

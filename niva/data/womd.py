@@ -18,7 +18,7 @@ from google.protobuf.message import DecodeError
 from waymo_open_dataset.protos import scenario_pb2
 
 from niva.data.scenario import ScenarioArrays, ScenarioFormatError, scenario_from_proto, validate_scenario
-from niva.data.tfrecord import CorruptRecordError, iter_indexed_records
+from niva.data.tfrecord import CorruptRecordError, iter_record_spans
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +101,8 @@ def iter_indexed_scenarios(
     path: str | os.PathLike,
     skip_corrupt: bool = False,
     on_skip: Callable[[CorruptRecordError], None] | None = None,
+    start_offset: int = 0,
+    start_index: int = 0,
 ) -> Iterator[tuple[int, scenario_pb2.Scenario]]:
     """Stream ``(record index in the file, scenario)`` pairs of one file.
 
@@ -109,10 +111,25 @@ def iter_indexed_scenarios(
     with a bad payload checksum, or one framed correctly that does not parse as a Scenario, is skipped alone; a
     corrupt length loses the bytes up to the next valid record header, a truncated tail the rest of the file
     (those errors carry ``bytes_lost``; see :func:`niva.data.tfrecord.iter_indexed_records`). The protos are not
-    validated: :func:`iter_scenario_arrays` does that.
+    validated: :func:`iter_scenario_arrays` does that. ``start_offset`` / ``start_index``: begin at that record of a
+    plain file (:func:`niva.data.tfrecord.scan_record_offsets`).
     """
+    for index, _, scenario in iter_located_scenarios(path, skip_corrupt, on_skip, start_offset, start_index):
+        yield index, scenario
+
+
+def iter_located_scenarios(
+    path: str | os.PathLike,
+    skip_corrupt: bool = False,
+    on_skip: Callable[[CorruptRecordError], None] | None = None,
+    start_offset: int = 0,
+    start_index: int = 0,
+) -> Iterator[tuple[int, int, scenario_pb2.Scenario]]:
+    """``(record index, record offset, scenario)``: :func:`iter_indexed_scenarios` plus where each record starts
+    (for :func:`niva.data.tfrecord.read_record_at`)."""
     on_corrupt = (lambda err: _skip(err, on_skip)) if skip_corrupt else None
-    for index, payload in iter_indexed_records(path, on_corrupt=on_corrupt):
+    for index, offset, payload in iter_record_spans(path, on_corrupt=on_corrupt, start_offset=start_offset,
+                                                    start_index=start_index):
         scenario = scenario_pb2.Scenario()
         try:
             scenario.ParseFromString(payload)
@@ -122,7 +139,7 @@ def iter_indexed_scenarios(
                 raise err from exc
             _skip(err, on_skip)
             continue
-        yield index, scenario
+        yield index, offset, scenario
 
 
 def iter_checked_scenarios(
@@ -130,15 +147,18 @@ def iter_checked_scenarios(
     skip_corrupt: bool = False,
     on_skip: Callable[[CorruptRecordError], None] | None = None,
     require_sim_agents: bool = False,
+    start_offset: int = 0,
+    start_index: int = 0,
 ) -> Iterator[tuple[int, scenario_pb2.Scenario, ScenarioArrays]]:
     """Stream ``(record index, proto, arrays)`` for the valid scenarios of one file.
 
     Each proto is converted (:func:`~niva.data.scenario.scenario_from_proto`) and validated
     (:func:`~niva.data.scenario.validate_scenario`) as it is read, so a bad scenario is reported with its file and
     record index like a corrupt record (an :class:`InvalidScenarioError`: raised, or skipped with ``skip_corrupt``)
-    instead of failing later in a job that cannot say where it came from.
+    instead of failing later in a job that cannot say where it came from. ``start_offset`` / ``start_index``: begin
+    at that record of a plain file (a distributed rollout task's part of a shard).
     """
-    for index, proto in iter_indexed_scenarios(path, skip_corrupt, on_skip):
+    for index, proto in iter_indexed_scenarios(path, skip_corrupt, on_skip, start_offset, start_index):
         try:
             arrays = scenario_from_proto(proto)
             validate_scenario(arrays, require_sim_agents)

@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report-only", action="store_true",
                         help="rebuild results.csv / tables / plot / provenance from the finished cells only")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    from niva.executor import add_executor_arguments
+
+    add_executor_arguments(parser)  # the cells' rollouts and scoring (training stays local / torchrun)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,12 +81,19 @@ def run(args: argparse.Namespace) -> int:
         print(f"rebuilt from {len(done)} of {len(rows)} cells: " + ", ".join(str(p) for p in paths.values()))
         return 0
 
-    from niva.jobs.ablation_stages import ComponentMissing
+    from niva.executor import ExecutorLost, executor_from_args
+    from niva.jobs.ablation_stages import ComponentMissing, RealStages
 
+    executor = executor_from_args(args)
     try:
-        result = run_job(spec, out, force=args.force, progress=not args.quiet)
+        with executor:
+            result = run_job(spec, out, stages=RealStages(executor=executor), force=args.force,
+                             progress=not args.quiet)
     except ComponentMissing as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 3
+    except ExecutorLost as exc:
+        print(f"niva ablation: {exc}", file=sys.stderr)
         return 3
     print(f"{spec.name} ({spec.profile}): {len(result.computed)} cells computed, {len(result.reused)} reused, "
           f"{result.wall_s:.1f} s")

@@ -252,10 +252,13 @@ def pick_engine(engine: str) -> str:
 
 
 def evaluate_model(spec: AblationSpec, cell: Cell, data: DataSet, model: TrainedModel | None, work_dir: Path,
-                   *, fingerprint: str = "", force: bool = False, policy: str = "niva") -> dict:
+                   *, fingerprint: str = "", force: bool = False, policy: str = "niva", executor=None) -> dict:
     """Roll the trained NIVA policy out on the validation scenarios (timed by the runner), score, aggregate.
 
-    ``policy`` other than ``niva`` (a registry name, e.g. a baseline) is only for checking this path itself."""
+    ``policy`` other than ``niva`` (a registry name, e.g. a baseline) is only for checking this path itself.
+    ``executor`` (:mod:`niva.executor`; None: this process / the spec's local workers): where the rollouts and the
+    scoring run. The figures are the same bit for bit; under a distributed executor the process CPU time of this
+    process says nothing about the rollouts, so ``cpu_ms_per_scenario`` is None there."""
     from niva.sim.runner import read_timing, run_rollouts
     from niva.wosac.aggregate import bucket_values, dataset_means
     from niva.wosac.config import load_metrics_config
@@ -271,7 +274,8 @@ def evaluate_model(spec: AblationSpec, cell: Cell, data: DataSet, model: Trained
         shutil.rmtree(work_dir)
     _fresh_work_dir(work_dir, fingerprint)
     common = dict(num_rollouts=spec.eval.rollouts, seed=cell.seed, workers=1, batch_size=spec.eval.batch_size,
-                  policy_kwargs=policy_kwargs, progress=False)
+                  policy_kwargs=policy_kwargs, progress=False, executor=executor)
+    distributed = executor is not None and executor.distributed
     if spec.eval.warmup_scenarios:
         # Not timed: first-call costs (allocator growth, kernel selection, CUDA context) are not per-scenario costs.
         shutil.rmtree(work_dir / "warmup", ignore_errors=True)  # a resumed cell warms up again
@@ -282,7 +286,8 @@ def evaluate_model(spec: AblationSpec, cell: Cell, data: DataSet, model: Trained
                            **common)
     # Process CPU time per simulated scenario: on a shared machine the wall-clock ms/scenario moves with other
     # people's load, CPU time (with pinned threads) much less - both are reported.
-    cpu_ms = 1000.0 * (time.process_time() - cpu0) / summary.simulated if summary.simulated else None
+    cpu_ms = 1000.0 * (time.process_time() - cpu0) / summary.simulated if summary.simulated and not distributed \
+        else None
     if summary.failed:
         raise RuntimeError(f"cell {cell.key}: {len(summary.failed)} scenarios' rollouts failed validation: "
                            f"{summary.failed[:3]}")
@@ -294,7 +299,7 @@ def evaluate_model(spec: AblationSpec, cell: Cell, data: DataSet, model: Trained
     engine = pick_engine(spec.eval.engine)
     scored = score_dataset(work_dir / "rollouts", list(data.val_paths), config=spec.eval.metric_config,
                            engine=engine, workers=spec.eval.workers, store_dir=work_dir / "scoring",
-                           max_scenarios=len(timing), progress=False)
+                           max_scenarios=len(timing), progress=False, executor=executor)
     if scored.errors:
         raise RuntimeError(f"cell {cell.key}: scoring failed for {len(scored.errors)} scenarios: {scored.errors[:3]}")
     if len(scored.records) != len(timing):
@@ -358,7 +363,13 @@ def torch_threads(n: int | None):
 
 
 class RealStages:
-    """The default stages of every job: the project's real components."""
+    """The default stages of every job: the project's real components. ``executor`` (:mod:`niva.executor`) runs the
+    cells' rollouts and scoring (None: this machine, as the spec says); training stays local (or ``torchrun``)."""
+
+    executor = None  # subclasses that do not call __init__ keep the local default
+
+    def __init__(self, executor=None):
+        self.executor = executor
 
     def prepare_data(self, spec: AblationSpec) -> DataSet:
         return prepare_data(spec)
@@ -374,7 +385,7 @@ class RealStages:
 
         with torch_threads(spec.eval.torch_threads):
             return evaluate_model(spec, cell, data, model, work_dir, fingerprint=cell_fingerprint(spec, cell),
-                                  force=force)
+                                  force=force, executor=self.executor)
 
 
 def missing_components() -> list[str]:

@@ -120,6 +120,19 @@ def write_diagnosis(data: str, out: Path, policy: str, max_scenarios: int | None
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.executor import ExecutorLost, executor_from_args
+
+    started = time.perf_counter()
+    executor = executor_from_args(args)  # one cluster (or local:N) for every policy's rollouts and scores
+    try:
+        with executor:
+            return _run(args, executor, started)
+    except ExecutorLost as exc:
+        print(f"niva eval-val: {exc}", file=sys.stderr)
+        return 3
+
+
+def _run(args: argparse.Namespace, executor, started: float) -> int:
     from niva.data.tfrecord import CorruptRecordError
     from niva.jobs.evaluate_cmd import evaluate, print_doc
     from niva.sim.runner import rollouts_dir, run_rollouts
@@ -127,7 +140,6 @@ def run(args: argparse.Namespace) -> int:
     from niva.wosac.plot import plot_dataset
     from niva.wosac.scoring import ScoringInterrupted
 
-    started = time.perf_counter()
     engine = args.engine or default_engine()
     official_sample = args.official_sample
     if args.engine is None and official_sample is None:
@@ -145,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     engine_label = engine if official_sample is None else f"{engine} (official on a {official_sample:g} sample)"
     print(f"eval-val: data {data}; policies {', '.join(policies)}; engine {engine_label}; config {args.config}; "
-          f"{'all' if max_scenarios is None else max_scenarios} scenarios per policy; out {args.out}")
+          f"{'all' if max_scenarios is None else max_scenarios} scenarios per policy; out {args.out}; "
+          f"executor {executor.describe()}")
 
     failures = 0
     for name in policies:
@@ -155,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         summary = run_rollouts(name, data, out, num_rollouts=args.rollouts, seed=args.rollout_seed,
                                workers=max(1, args.workers), max_scenarios=max_scenarios,
                                batch_size=args.batch_size, policy_kwargs=kwargs, skip_corrupt=args.skip_corrupt,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, executor=executor)
         print(f"[{name}] rollouts: {summary.simulated} simulated, {summary.skipped} resumed, "
               f"{len(summary.failed)} failed ({time.perf_counter() - t0:.0f} s)"
               + (f"; data: {summary.corrupt.describe()}" if summary.corrupt.count else ""))
@@ -165,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
             doc, result = evaluate(rollouts_dir(out), data, out, name, config=args.config, engine=engine,
                                    workers=max(1, args.workers), max_scenarios=max_scenarios,
                                    official_sample=official_sample, bootstrap=args.bootstrap, seed=args.seed,
-                                   progress=not args.no_progress, skip_corrupt=args.skip_corrupt)
+                                   progress=not args.no_progress, skip_corrupt=args.skip_corrupt,
+                                   executor=executor)
         except ScoringInterrupted as exc:
             print(f"niva eval-val: {exc}", file=sys.stderr)
             return 3

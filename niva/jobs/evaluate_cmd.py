@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from niva.argtypes import bootstrap_count, non_negative, positive
+from niva.executor import add_executor_arguments
 
 DEFAULT_DATA_DIR = "data/synth"
 
@@ -47,6 +48,7 @@ def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bootstrap", type=bootstrap_count, default=1000, help="bootstrap resamples for the 95%% CIs")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap / sampling seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_executor_arguments(parser)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,15 +71,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def evaluate(rollouts: Path, data, out: Path, policy: str, config: str = "2024", engine: str | None = None,
              workers: int = 1, max_scenarios: int | None = None, official_sample: float | None = None,
              num_parameters: int | None = None, bootstrap: int = 1000, seed: int = 0, progress: bool = True,
-             skip_corrupt: bool = False):
-    """Score + report; returns (metrics document, ScoringResult). Raises ScoringInterrupted on a crash."""
+             skip_corrupt: bool = False, executor=None):
+    """Score + report; returns (metrics document, ScoringResult). Raises ScoringInterrupted on a crash.
+    ``executor``: a :mod:`niva.executor` executor (None: this machine's pools, ``workers`` processes)."""
     from niva.wosac.report import write_run_report
     from niva.wosac.scoring import score_dataset
 
     engine = engine or "official"  # the hook: eval-val passes its own choice once the fast engine lands
     result = score_dataset(rollouts, data, config=config, engine=engine, workers=workers, store_dir=out / "scoring",
                            max_scenarios=max_scenarios, official_sample=official_sample, sample_seed=seed,
-                           progress=progress, skip_corrupt=skip_corrupt)
+                           progress=progress, skip_corrupt=skip_corrupt, executor=executor)
     if not result.records:
         raise RuntimeError(
             f"no scenario could be scored (rollouts {rollouts}, data {data}): "
@@ -114,8 +117,10 @@ def print_doc(doc, out: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from niva.data.tfrecord import CorruptRecordError
+    from niva.executor import executor_from_args
     from niva.wosac.scoring import ScoringInterrupted
 
+    executor = executor_from_args(args)
     data = args.data
     if data is None:
         from niva.data.womd import split_glob
@@ -123,12 +128,13 @@ def run(args: argparse.Namespace) -> int:
         data = split_glob(DEFAULT_DATA_DIR, "validation")
     out = args.out or default_out(args.rollouts)
     try:
-        doc, result = evaluate(
-            args.rollouts, data, out, args.policy or infer_policy(args.rollouts), config=args.config,
-            engine=args.engine, workers=args.workers, max_scenarios=args.max_scenarios,
-            official_sample=args.official_sample, num_parameters=args.num_parameters, bootstrap=args.bootstrap,
-            seed=args.seed, progress=not args.no_progress, skip_corrupt=args.skip_corrupt,
-        )
+        with executor:
+            doc, result = evaluate(
+                args.rollouts, data, out, args.policy or infer_policy(args.rollouts), config=args.config,
+                engine=args.engine, workers=args.workers, max_scenarios=args.max_scenarios,
+                official_sample=args.official_sample, num_parameters=args.num_parameters, bootstrap=args.bootstrap,
+                seed=args.seed, progress=not args.no_progress, skip_corrupt=args.skip_corrupt, executor=executor,
+            )
     except ScoringInterrupted as exc:
         print(f"niva evaluate: {exc}", file=sys.stderr)
         return 3

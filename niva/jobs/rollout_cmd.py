@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from niva.argtypes import positive
+from niva.executor import add_executor_arguments
 
 
 def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="output folder (rollouts go to OUT/rollouts/)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--list-policies", action="store_true", help="print the available policies and exit")
+    add_executor_arguments(parser)
     from niva.sim.niva_options import add_niva_arguments  # NIVA's options (sampler engineer's hook)
 
     add_niva_arguments(parser)
@@ -45,6 +47,7 @@ def data_arg(value: str) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     from niva.data.tfrecord import CorruptRecordError
+    from niva.executor import ExecutorLost, executor_from_args
     from niva.sim.runner import RunConfigMismatch, run_rollouts
 
     if args.list_policies:
@@ -66,12 +69,19 @@ def run(args: argparse.Namespace) -> int:
     except (KeyError, TypeError, ValueError, FileNotFoundError) as exc:
         print(f"niva rollout: {exc}", file=sys.stderr)
         return 2
+    executor = executor_from_args(args)  # a bad --executor/--scheduler is a one-line error before any work
     try:
-        summary = run_rollouts(
-            policy if args.workers <= 1 else args.policy, data_arg(args.data), args.out, num_rollouts=args.rollouts,
-            seed=args.seed, workers=args.workers, max_scenarios=args.max_scenarios, batch_size=args.batch_size,
-            policy_kwargs=policy_kwargs(args), skip_corrupt=args.skip_corrupt, progress=not args.quiet,
-        )
+        with executor:
+            # One local process: hand over the policy already built; workers (local or Dask) build theirs by name.
+            summary = run_rollouts(
+                policy if args.workers <= 1 and not executor.distributed else args.policy, data_arg(args.data),
+                args.out, num_rollouts=args.rollouts, seed=args.seed, workers=args.workers,
+                max_scenarios=args.max_scenarios, batch_size=args.batch_size, policy_kwargs=policy_kwargs(args),
+                skip_corrupt=args.skip_corrupt, progress=not args.quiet, executor=executor,
+            )
+    except ExecutorLost as exc:
+        print(f"niva rollout: {exc}", file=sys.stderr)
+        return 3
     except CorruptRecordError:
         raise  # the CLI prints it, with the --skip-corrupt hint
     except (RunConfigMismatch, FileNotFoundError, ValueError) as exc:  # settings, paths, data unfit for the policy

@@ -18,9 +18,11 @@ DEFAULT_DATA_DIR = "data/synth"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from niva.executor import add_executor_arguments
     from niva.jobs.rollout_cmd import add_policy_arguments
 
     add_policy_arguments(parser)
+    add_executor_arguments(parser)
     parser.add_argument("--womd", default=None, help="a WOMD download (DIR/testing/*.tfrecord-*); default: synthetic")
     parser.add_argument("--out", default="submissions", help="archive OUT/<policy>.tar.gz, rollouts OUT/<policy>/")
     parser.add_argument("--metadata", default=None,
@@ -55,6 +57,18 @@ def _synthetic_test_glob(data_dir: str, workers: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.executor import ExecutorLost, executor_from_args
+
+    executor = executor_from_args(args)  # one cluster (or local:N) for the rollouts and the synthetic score
+    try:
+        with executor:
+            return _run(args, executor)
+    except ExecutorLost as exc:
+        print(f"niva submit-test: {exc}", file=sys.stderr)
+        return 3
+
+
+def _run(args: argparse.Namespace, executor) -> int:
     from niva.data.womd import split_glob
     from niva.jobs.rollout_cmd import policy_kwargs
     from niva.sim.registry import get_policy
@@ -99,9 +113,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"[1/4] rollouts of {args.policy} on {test_glob} -> {work / 'rollouts'}")
     # One process: hand over the policy already built (a model loads once); workers build their own by name.
     try:
-        summary = run_rollouts(policy if args.workers <= 1 else args.policy, test_glob, work,
-                               num_rollouts=args.rollouts, seed=args.seed, workers=args.workers, max_scenarios=args.max_scenarios, batch_size=args.batch_size,
-                               policy_kwargs=kwargs, skip_corrupt=args.skip_corrupt, progress=not args.quiet)
+        summary = run_rollouts(policy if args.workers <= 1 and not executor.distributed else args.policy, test_glob,
+                               work, num_rollouts=args.rollouts, seed=args.seed, workers=args.workers,
+                               max_scenarios=args.max_scenarios, batch_size=args.batch_size, policy_kwargs=kwargs,
+                               skip_corrupt=args.skip_corrupt, progress=not args.quiet, executor=executor)
     except (RunConfigMismatch, FileNotFoundError, ValueError) as exc:  # settings, paths, data unfit for the policy
         print(f"niva submit-test: error: {exc}", file=sys.stderr)
         return 2
@@ -146,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         doc, result = evaluate(work / "rollouts", hidden, work, args.policy, config=args.config, engine=args.engine,
                                workers=args.workers, max_scenarios=args.max_scenarios,
-                               num_parameters=policy.num_parameters, progress=not args.quiet)
+                               num_parameters=policy.num_parameters, progress=not args.quiet, executor=executor)
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"niva submit-test: scoring failed: {exc}", file=sys.stderr)
         return 2

@@ -25,7 +25,7 @@ import torch
 
 from niva.data.features import MAP_COORD_SCALE, NivaBatch, road_edge_token_mask
 
-# heading nudges (rad) and step scales tried, cheapest first by ``_COST``
+# heading nudges (rad) and step scales tried; cost |nudge| / 0.03 + 4 (1 - scale), standing still last
 _NUDGES = (0.0, 0.03, -0.03, 0.06, -0.06, 0.12, -0.12, 0.25, -0.25)
 _SCALES = (1.0, 0.7, 0.4, 0.0)
 TOLERANCE = 0.05  # m: tracker-scale slack before the rule acts

@@ -6,12 +6,22 @@ Outputs, under ``OUT/rollouts/``:
   the length and crc32 its timing line recorded (files without them are parsed instead): a damaged file (cut by a
   full disk, a failed copy) is deleted and redone, with a warning naming it (:func:`verify_finished_rollouts`).
 - ``_timing.jsonl``: one line per simulated scenario (``ms`` = policy wall time per scenario of its batch; ``bytes``
-  and ``crc32`` of the file written).
+  and ``crc32`` of the file written). Under a distributed executor each worker process appends to its own
+  ``_timing.parts/<host>-<pid>.jsonl`` instead (one writer per file, so shared storage such as NFS, where appends
+  from several machines may interleave, is safe); :func:`read_timing` reads both.
 - ``_run.json``: policy, its settings, seed and rollout count; a rerun with other settings into the same folder is
   refused (it would mix two policies' rollouts).
 
 Determinism: scenario ``s`` gets the seed ``scenario_seed(seed, s)``; with a policy that draws per scenario from it,
-the files are byte-identical whatever ``batch_size`` and ``workers`` are.
+the files are byte-identical whatever ``batch_size``, ``workers`` and the executor are.
+
+Executors (:mod:`niva.executor`): the shard is the unit of work in this process (one worker) and in spawned local
+processes (``workers``); on a Dask cluster (``executor=DaskExecutor(...)``) a task is up to ``DASK_TASK_SCENARIOS``
+consecutive records of a shard (found from the framing alone, so a 150-shard WOMD split is not 150 tasks at most),
+which the worker reads itself, writing its files into the job folder (shared storage) and returning only counts. A
+Dask task whose worker dies is rerun elsewhere; it skips the files its first run finished (they were renamed into
+place whole) and redoes the rest, so nothing is lost or written twice; a task that fails for good is listed in
+``failed`` with its shard and records.
 """
 
 from __future__ import annotations
@@ -23,7 +33,7 @@ import os
 import time
 import zlib
 from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing.managers import SyncManager
 from pathlib import Path
@@ -38,12 +48,15 @@ from niva.sim.rollouts import NUM_FUTURE_STEPS, Rollouts
 from niva.data.tfrecord import SkipTally
 from niva.errors import NivaError
 from niva.procs import watch_parent
+from niva.executor import Executor, LocalExecutor, TaskFailed
 
 log = logging.getLogger(__name__)
 
 ROLLOUTS_SUBDIR = "rollouts"
 TIMING_FILE = "_timing.jsonl"
+TIMING_PARTS = "_timing.parts"  # distributed workers: one timing JSONL per worker process
 RUN_FILE = "_run.json"
+DASK_TASK_SCENARIOS = 32  # a distributed rollout task: up to this many consecutive scenarios of one shard
 
 
 class RunConfigMismatch(RuntimeError, NivaError):
@@ -119,8 +132,30 @@ class PolicySpec:
         return get_policy(self.name, **self.kwargs)
 
     def cache_key(self) -> str | None:
-        """Workers build a named policy once and reuse it for every shard (a model loads once per process)."""
-        return None if self.instance is not None else json.dumps([self.name, self.kwargs], sort_keys=True, default=str)
+        """Workers build a named policy once and reuse it for every shard (a model loads once per process).
+
+        A keyword that names a file (a checkpoint) keys by its size and mtime too: a long-lived Dask worker serving
+        several jobs rebuilds the policy when the checkpoint at that path was replaced."""
+        if self.instance is not None:
+            return None
+        files = {}
+        for name, value in self.kwargs.items():
+            if isinstance(value, (str, os.PathLike)) and os.path.isfile(value):
+                st = os.stat(value)
+                files[name] = [st.st_size, st.st_mtime_ns]
+        return json.dumps([self.name, self.kwargs, files], sort_keys=True, default=str)
+
+    def absolute(self) -> "PolicySpec":
+        """The same spec with relative file paths among its keywords made absolute (a Dask worker may run in
+        another working directory)."""
+        if self.instance is not None:
+            return self
+        def is_path(v) -> bool:  # a checkpoint-like file, not a word such as "cpu" that a file happens to match
+            return isinstance(v, (str, os.PathLike)) and os.path.isfile(v) and (
+                os.sep in str(v) or "." in os.path.basename(str(v)))
+
+        kwargs = {k: os.path.abspath(v) if is_path(v) else v for k, v in self.kwargs.items()}
+        return PolicySpec(name=self.name, kwargs=kwargs)
 
 
 @dataclass
@@ -145,19 +180,35 @@ def rollouts_dir(out_dir: str | os.PathLike) -> Path:
 
 
 def read_timing(out_or_rollouts_dir: str | os.PathLike) -> dict[str, dict[str, Any]]:
-    """scenario_id -> its last timing record (``ms``, ``batch_size``, ``num_agents``, ``policy``, ...)."""
+    """scenario_id -> its last timing record (``ms``, ``batch_size``, ``num_agents``, ``policy``, ...).
+
+    Reads ``_timing.jsonl`` and the distributed workers' ``_timing.parts/*.jsonl``; of several records of one
+    scenario the latest ``written_at`` wins (records without one, from older runs, rank below and by line order)."""
     root = Path(out_or_rollouts_dir)
-    path = root / TIMING_FILE if (root / TIMING_FILE).exists() else rollouts_dir(root) / TIMING_FILE
+    rdir = root if (root / TIMING_FILE).exists() or (root / TIMING_PARTS).is_dir() else rollouts_dir(root)
+    files = [rdir / TIMING_FILE]
+    if (rdir / TIMING_PARTS).is_dir():
+        files += sorted((rdir / TIMING_PARTS).glob("*.jsonl"))
     records: dict[str, dict[str, Any]] = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
+    rank: dict[str, tuple] = {}
+    for file_number, path in enumerate(files):
+        if not path.exists():
+            continue
+        for line_number, line in enumerate(path.read_text().splitlines()):
             line = line.strip()
-            if line:
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut by a crash
-                records[rec["scenario_id"]] = rec
+            if not line:
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a crash
+            if not isinstance(rec, dict) or "scenario_id" not in rec:
+                continue
+            order = (float(rec.get("written_at") or 0.0), file_number, line_number)
+            sid = rec["scenario_id"]
+            if sid not in rank or order >= rank[sid]:
+                rank[sid] = order
+                records[sid] = rec
     return records
 
 
@@ -303,6 +354,9 @@ class _ShardTask:
     seed: int
     batch_size: int
     skip_corrupt: bool
+    timing_parts: bool = False  # distributed: timing lines go to _timing.parts/<host>-<pid>.jsonl
+    start_index: int = 0  # a part of the shard: its records from this index (at start_offset) up to limit
+    start_offset: int = 0
 
 
 _WORKER_POLICY: dict[str, Policy] = {}  # per process: a named policy (a model) is built once
@@ -321,6 +375,11 @@ def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
             _WORKER_POLICY[key] = policy
     rdir = Path(task.rdir)
     timing = rdir / TIMING_FILE
+    if task.timing_parts:
+        from niva.atomic import HOST_TAG
+
+        timing = rdir / TIMING_PARTS / f"{HOST_TAG}-{os.getpid()}.jsonl"
+        timing.parent.mkdir(parents=True, exist_ok=True)
     result = {"simulated": 0, "skipped": 0, "failed": [], "policy_seconds": 0.0, "scenario_ids": [],
               "corrupt": SkipTally()}
     order: list[str] = []  # every scenario of the shard in data order; those that end with a file are reported
@@ -352,6 +411,7 @@ def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
                 "export_ms": round(1000.0 * (time.perf_counter() - t0), 3), "batch_size": len(pending),
                 "num_agents": ro.num_agents, "num_rollouts": task.num_rollouts, "policy": policy.name,
                 "shard": os.path.basename(task.path), "pid": os.getpid(), "bytes": size, "crc32": crc,
+                "written_at": round(time.time(), 6),
             })
             result["simulated"] += 1
             done.add(ro.scenario_id)
@@ -364,7 +424,8 @@ def _run_shard(task: _ShardTask, progress=None) -> dict[str, Any]:
         if task.limit == 0:
             return
         for index, proto, arrays in iter_checked_scenarios(task.path, task.skip_corrupt, result["corrupt"],
-                                                           require_sim_agents=True):
+                                                           require_sim_agents=True, start_offset=task.start_offset,
+                                                           start_index=task.start_index):
             if task.limit is not None and index >= task.limit:
                 return
             yield proto, arrays
@@ -413,12 +474,18 @@ def run_rollouts(
     policy_kwargs: dict[str, Any] | None = None,
     skip_corrupt: bool = False,
     progress: bool = True,
+    executor: Executor | None = None,
+    task_scenarios: int = DASK_TASK_SCENARIOS,
 ) -> RolloutSummary:
     """Roll ``policy`` out on every scenario of ``data`` (paths/globs of Scenario shards) into ``OUT/rollouts/``.
 
     ``policy`` is a registry name (built with ``policy_kwargs`` in every worker) or a :class:`Policy` instance
-    (pickled to workers when ``workers`` > 1). Workers split the work by shard. Returns counts and timing;
-    scenarios whose export failed validation are listed in ``failed`` (nothing is written for them).
+    (pickled to workers when ``workers`` > 1 or the executor is distributed). Workers split the work by shard.
+    ``executor``: None or a :class:`~niva.executor.LocalExecutor` runs as always (``workers`` processes on this
+    machine); a distributed one (:class:`~niva.executor.DaskExecutor`) sends the shards to the cluster in tasks of
+    up to ``task_scenarios`` consecutive scenarios (a whole shard when it is GZIP or its framing is damaged;
+    ``workers`` is then the cluster's business). Returns counts and timing; scenarios whose export failed
+    validation, and shards whose task failed for good, are listed in ``failed`` (nothing is written for them).
     """
     from tqdm import tqdm
 
@@ -431,15 +498,28 @@ def run_rollouts(
     built = spec.build()  # fail fast (unknown policy, bad kwargs) before any worker starts
     if spec.instance is None:
         spec = PolicySpec(name=spec.name, kwargs=spec.kwargs)
+    from niva.atomic import remove_stale_temps
+
+    distributed = executor is not None and executor.distributed
     rdir = rollouts_dir(out_dir)
     paths = expand_paths(data)
     _check_run_manifest(rdir, {
         "policy": built.name, "policy_settings": built.describe(), "seed": int(seed), "num_rollouts": num_rollouts,
         "data": [str(p) for p in paths],
     })
+    remove_stale_temps(rdir)  # left by a writer killed mid-file in an earlier run (no worker of this run is up)
     damaged = verify_finished_rollouts(rdir, num_rollouts)  # before the workers: they skip what exists
-    tasks = [_ShardTask(str(p), limit, spec, str(rdir), num_rollouts, int(seed), max(1, batch_size), skip_corrupt)
-             for p, limit in _shard_limits(paths, max_scenarios, skip_corrupt)]
+    if distributed:  # workers may run elsewhere, in another working directory: ship absolute paths only
+        spec, task_rdir = spec.absolute(), str(rdir.resolve())
+        task_paths = [p.resolve() for p in paths]
+    else:
+        task_rdir, task_paths = str(rdir), paths
+    limits = _shard_limits(task_paths, max_scenarios, skip_corrupt)
+    tasks = [_ShardTask(str(p), limit, spec, task_rdir, num_rollouts, int(seed), max(1, batch_size), skip_corrupt,
+                        timing_parts=distributed)
+             for p, limit in limits]
+    if distributed:
+        tasks = split_shard_tasks(tasks, task_scenarios)
     summary = RolloutSummary(out_dir=rdir, damaged=damaged)
     started = time.perf_counter()
     bar = tqdm(total=max_scenarios, desc=f"rollout {built.name}", unit="scenario", disable=not progress)
@@ -460,7 +540,9 @@ def run_rollouts(
         summary.policy_seconds += res["policy_seconds"]
 
     try:
-        if workers <= 1 or len(tasks) <= 1:
+        if distributed:
+            _run_distributed(executor, tasks, built.name, merge, tick)
+        elif workers <= 1 or len(tasks) <= 1:
             key = spec.cache_key()
             if key:
                 _WORKER_POLICY[key] = built
@@ -478,8 +560,9 @@ def run_rollouts(
                 queue = manager.Queue()
                 n_workers = min(workers, len(tasks))
                 threads = max(1, (os.cpu_count() or 1) // n_workers)
-                with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_worker_init,
-                                         initargs=(threads, os.getpid())) as pool:
+                local = executor if executor is not None else LocalExecutor()
+                with local.pool(n_workers, initializer=_worker_init, initargs=(threads, os.getpid()),
+                                role="rollout", name=f"rollout-{built.name}") as pool:
                     futures = {pool.submit(_run_shard_in_worker, task, queue): i for i, task in enumerate(tasks)}
                     pending = set(futures)
                     while pending:
@@ -497,6 +580,61 @@ def run_rollouts(
                         pass
     finally:
         bar.close()
+    remove_stale_temps(rdir)  # every worker of this run is done: a temp file left now is a killed worker's
     summary.scenario_ids = [sid for i in sorted(results) for sid in results[i]["scenario_ids"]]
     summary.wall_seconds = time.perf_counter() - started
     return summary
+
+
+def split_shard_tasks(tasks: list[_ShardTask], per_task: int) -> list[_ShardTask]:
+    """Each shard's task cut into tasks of up to ``per_task`` consecutive records, in data order (so a cluster is
+    not limited to one task per shard: a WOMD split has 150 shards of ~300 scenarios). The records' offsets come
+    from the framing alone (:func:`niva.data.tfrecord.scan_record_offsets`); a GZIP shard or one whose framing is
+    damaged stays one task, read with the usual corrupt-record rules."""
+    from dataclasses import replace
+
+    from niva.data.tfrecord import scan_record_offsets
+
+    per_task = max(1, int(per_task))
+    out: list[_ShardTask] = []
+    for task in tasks:
+        offsets = scan_record_offsets(task.path)
+        stop = None if offsets is None else len(offsets) if task.limit is None else min(task.limit, len(offsets))
+        if stop is None or stop <= per_task:
+            out.append(task)
+            continue
+        for lo in range(0, stop, per_task):
+            out.append(replace(task, start_index=lo, start_offset=offsets[lo], limit=min(lo + per_task, stop)))
+    return out
+
+
+def _failed_shard(task: _ShardTask, reason: str) -> dict[str, Any]:
+    part = "" if not task.start_index and task.limit is None else \
+        f" (records {task.start_index}-{task.limit - 1 if task.limit is not None else 'end'})"
+    return {"simulated": 0, "skipped": 0, "failed": [f"shard {task.path}{part}: {reason}"], "policy_seconds": 0.0,
+            "scenario_ids": [], "corrupt": SkipTally()}
+
+
+def _run_distributed(executor: Executor, tasks: list[_ShardTask], policy_name: str, merge, tick) -> None:
+    """Every (part of a) shard as one task on the cluster (``role="rollout"``: ``--resources`` sends them to GPU
+    workers).
+
+    The tasks return counts only: the rollout files are on the shared job folder already. A shard whose task failed
+    for good (its code raised on every retry, or every worker that ran it died) is reported in ``failed``; losing
+    the scheduler raises :class:`~niva.executor.ExecutorLost` (a rerun resumes from the files)."""
+    pool = executor.pool(len(tasks), role="rollout", name=f"rollout-{policy_name}")
+    try:
+        futures = {pool.submit(_run_shard, task, label="its rollout task"): i for i, task in enumerate(tasks)}
+        for future in as_completed(futures):
+            index = futures[future]
+            try:
+                res = future.result()
+            except TaskFailed as exc:
+                res = _failed_shard(tasks[index], str(exc))
+                log.error("%s", res["failed"][0])
+            merge(index, res)
+            tick(res["simulated"], res["skipped"])
+    except BaseException:
+        pool.close(cancel=True)
+        raise
+    pool.close()

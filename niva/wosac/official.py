@@ -14,10 +14,9 @@ value the package itself substitutes when lanes or signals are missing - and fla
 from __future__ import annotations
 
 import contextlib
-import multiprocessing
 import os
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from typing import Any
 
 from niva.wosac.aggregate import METRIC_FIELDS
@@ -128,8 +127,15 @@ def _quiet_stderr_fd():
 def _worker_init(config_name_or_path: str, intra_op_threads: int, parent_pid: int) -> None:
     """Load TensorFlow and the config once per worker; first of all, end with the job that started the worker
     (an orphaned worker would hold ~0.9 GB of TensorFlow forever after a ``kill -9`` of ``niva evaluate``)."""
-    global _WORKER_CONFIG
     watch_parent(parent_pid)
+    load_worker(config_name_or_path, intra_op_threads)
+
+
+def load_worker(config_name_or_path: str, intra_op_threads: int = 1) -> None:
+    """What a scoring worker needs before its first scenario: TensorFlow (quietly), its thread counts, the config
+    and the traffic-light guard. The local pool's initializer calls it; on a Dask worker it runs once per process
+    (``niva.executor`` runs it before the process's first scoring task)."""
+    global _WORKER_CONFIG
     os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
     with _quiet_stderr_fd():  # import errors still surface as Python exceptions
         import tensorflow as tf
@@ -146,7 +152,8 @@ def _worker_init(config_name_or_path: str, intra_op_threads: int, parent_pid: in
     install_tl_guard()
 
 
-def _worker_score(scenario_bytes: bytes, rollout_path: str) -> dict[str, Any]:
+def _worker_score(scenario_bytes: bytes, rollout_path: str, config=None) -> dict[str, Any]:
+    """Score one scenario in a worker, with ``config`` (default: the one the worker was started with)."""
     from waymo_open_dataset.protos import scenario_pb2
 
     from niva.wosac.submission import read_scenario_rollouts
@@ -157,7 +164,7 @@ def _worker_score(scenario_bytes: bytes, rollout_path: str) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - a corrupt file must name itself
         raise ScenarioScoringError(f"scenario {scenario.scenario_id}: {exc}") from None
     try:
-        record = score_scenario(scenario, rollouts, _WORKER_CONFIG)
+        record = score_scenario(scenario, rollouts, _WORKER_CONFIG if config is None else config)
     except ScenarioScoringError as exc:
         raise ScenarioScoringError(f"{rollout_path}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - report which scenario broke the official code
@@ -169,34 +176,26 @@ def _worker_score(scenario_bytes: bytes, rollout_path: str) -> dict[str, Any]:
 
 
 class OfficialScorerPool:
-    """``with OfficialScorerPool(config, workers) as pool: fut = pool.submit(scenario_bytes, rollout_path)``."""
+    """``with OfficialScorerPool(config, workers) as pool: fut = pool.submit(scenario_bytes, rollout_path)``.
+
+    One scenario per task, its bytes in the task: this machine's spawned pool (``niva.executor.LocalPool``). A Dask
+    cluster scores groups of scenarios by reference instead (``niva.wosac.scoring``)."""
 
     def __init__(self, config: str | os.PathLike, workers: int = 1):
+        from niva.executor import LocalPool
+
         self.workers = max(1, int(workers))
         threads = max(1, (os.cpu_count() or 1) // self.workers)
-        self._executor = ProcessPoolExecutor(
-            max_workers=self.workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_worker_init,
-            initargs=(str(config), threads, os.getpid()),
-        )
+        self._pool = LocalPool(self.workers, _worker_init, (str(config), threads, os.getpid()))
+        self._executor = self._pool._executor  # the ProcessPoolExecutor itself (tests check its initializer)
 
     def submit(self, scenario_bytes: bytes, rollout_path: str | os.PathLike) -> Future:
-        return self._executor.submit(_worker_score, scenario_bytes, str(rollout_path))
+        return self._pool.submit(_worker_score, scenario_bytes, str(rollout_path))
 
     def close(self, cancel: bool = False) -> None:
         """``cancel``: drop queued work and terminate the workers now (finished scenarios are already saved);
         otherwise wait for them to finish."""
-        if cancel:
-            processes = list((getattr(self._executor, "_processes", None) or {}).values())
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            for proc in processes:
-                if proc.is_alive():
-                    proc.terminate()
-            for proc in processes:
-                proc.join(timeout=10)
-        else:
-            self._executor.shutdown(wait=True)
+        self._pool.close(cancel=cancel)
 
     def __enter__(self) -> "OfficialScorerPool":
         return self

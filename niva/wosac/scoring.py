@@ -10,6 +10,16 @@ Engines: ``official`` (the reference), ``fast`` (``niva.wosac.fast``, imported o
 (fast on every scenario, official on all of them or on a seeded sample, and the largest per-field differences
 as parity evidence). The fast engine's contract is ``niva.wosac.fast.score_scenarios(scenarios, rollouts,
 config) -> list[dict]`` returning the per-scenario dicts of docs/ARCHITECTURE.md.
+
+Executors (:mod:`niva.executor`): locally, the official engine runs in this machine's spawned pool (one scenario
+per task) and the fast engine in this process, as always. On a Dask cluster both engines run as tasks of a group of
+scenarios: up to ``FAST_BATCH`` for the fast engine (its figures do not depend on the batching, bit for bit) and
+``DASK_OFFICIAL_GROUP`` for the official one, smaller when a job is too small to keep every worker busy. A task
+carries only file paths, record offsets and fingerprints (no scenario bytes through the scheduler); each worker
+reads its scenarios from the shared data and returns the records, and this process alone appends them to the store
+(one writer, so the store's append + fsync stays atomic whatever storage it is on). A group whose task failed for
+good is reported per scenario in ``errors``; losing the scheduler raises :class:`ScoringInterrupted` (a rerun
+resumes from the store).
 """
 
 from __future__ import annotations
@@ -18,9 +28,11 @@ import hashlib
 import importlib
 import json
 import logging
+import math
 import os
 import random
 import re
+import threading
 import time
 import warnings
 import zlib
@@ -31,12 +43,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from niva.executor import Executor, ExecutorLost, TaskFailed
 from niva.wosac.config import NAMED_CONFIGS, load_metrics_config, resolve_config_path
 
 log = logging.getLogger(__name__)
 
 ENGINES = ("official", "fast", "both")
 FAST_BATCH = 64
+DASK_OFFICIAL_GROUP = 4  # official scenarios per Dask task (10-60 s each: small groups balance the cluster)
 RECORD_CRC = "_crc32"  # the store line's checksum of its record; never part of the record itself
 _SCENARIO_ID = re.compile(r'"scenario_id"\s*:\s*("(?:[^"\\]|\\.)*")')
 
@@ -192,6 +206,15 @@ def iter_scenarios(paths: Sequence[Path], skip_corrupt: bool = False) -> Iterato
             yield path, scenario
 
 
+def _located_scenarios(paths: Sequence[Path], skip_corrupt: bool = False) -> Iterator[tuple[Path, int, int, Any]]:
+    """(file, record index, record offset, Scenario proto): :func:`iter_scenarios` plus where each record is."""
+    from niva.data.womd import iter_located_scenarios
+
+    for path in paths:
+        for index, offset, scenario in iter_located_scenarios(path, skip_corrupt=skip_corrupt):
+            yield path, index, offset, scenario
+
+
 def rollout_files(rollouts_dir: Path) -> dict[str, Path]:
     """scenario_id -> its rollout file (``<scenario_id>.binproto``, the runner's layout)."""
     from niva.wosac.submission import ROLLOUT_SUFFIX, list_rollout_files
@@ -276,51 +299,65 @@ def load_fast_engine():
     return module
 
 
-def _run_fast(
-    tasks: Iterator[tuple[str, bytes, Path, str]], store: ScoreStore, config_name: str, bar,
-    errors: list[dict[str, str]],
-) -> None:
+def _fast_score_batch(batch: Sequence[tuple[str, bytes, Path | str, str]], config,
+                      ) -> tuple[list[dict[str, Any]], list[dict[str, str]]]:
+    """Score one batch ``[(scenario_id, scenario bytes, rollout file, fingerprint), ...]`` with the fast engine:
+    (records in batch order, errors). The one batch step of both executors (the same batches give the same bits)."""
     from waymo_open_dataset.protos import scenario_pb2
 
     from niva.wosac.official import tl_guard_reason_from_map
     from niva.wosac.submission import read_scenario_rollouts
 
     fast = load_fast_engine()
+    records: list[dict[str, Any]] = []
+    errors: list[dict[str, str]] = []
+    scenarios, rollouts, fps = [], [], []
+    for sid, payload, path, fp in batch:
+        try:
+            rollouts.append(read_scenario_rollouts(path))
+        except Exception as exc:  # noqa: BLE001
+            errors.append({"scenario_id": sid, "engine": "fast", "error": str(exc)})
+            continue
+        scenarios.append(scenario_pb2.Scenario.FromString(payload))
+        fps.append(fp)
+    if not scenarios:
+        return records, errors
+    failed: dict[str, str] = {}
+    start = time.perf_counter()
+    recs = fast.score_scenarios(scenarios, rollouts, config,
+                                on_error=lambda sid, exc: failed.__setitem__(sid, str(exc)))
+    per = (time.perf_counter() - start) / len(scenarios)
+    by_id = {r["scenario_id"]: r for r in recs}
+    for scenario, fp in zip(scenarios, fps):
+        sid = scenario.scenario_id
+        if sid not in by_id:
+            errors.append({"scenario_id": sid, "engine": "fast",
+                           "error": f"scenario {sid}: {failed.get(sid, 'not scored by the fast engine')}"})
+            continue
+        rec = dict(by_id[sid])
+        if "tl_guard_applied" not in rec:  # the same bookkeeping as the official engine's map-based cases
+            reason = tl_guard_reason_from_map(scenario)
+            rec["tl_guard_applied"], rec["tl_guard_reason"] = reason is not None, reason
+        rec.setdefault("score_seconds", per)
+        rec["rollout_fingerprint"] = fp
+        rec["engine"] = "fast"
+        records.append(rec)
+    return records, errors
+
+
+def _run_fast(
+    tasks: Iterator[tuple[str, bytes, Path, str]], store: ScoreStore, config_name: str, bar,
+    errors: list[dict[str, str]],
+) -> None:
+    load_fast_engine()
     config = load_metrics_config(config_name)
 
     def flush(batch):
-        scenarios, rollouts, fps = [], [], []
-        for sid, payload, path, fp in batch:
-            try:
-                rollouts.append(read_scenario_rollouts(path))
-            except Exception as exc:  # noqa: BLE001
-                errors.append({"scenario_id": sid, "engine": "fast", "error": str(exc)})
-                bar.update(1)
-                continue
-            scenarios.append(scenario_pb2.Scenario.FromString(payload))
-            fps.append(fp)
-        if not scenarios:
-            return
-        failed: dict[str, str] = {}
-        start = time.perf_counter()
-        recs = fast.score_scenarios(scenarios, rollouts, config,
-                                    on_error=lambda sid, exc: failed.__setitem__(sid, str(exc)))
-        per = (time.perf_counter() - start) / len(scenarios)
-        by_id = {r["scenario_id"]: r for r in recs}
-        for scenario, fp in zip(scenarios, fps):
-            sid = scenario.scenario_id
-            if sid not in by_id:
-                errors.append({"scenario_id": sid, "engine": "fast",
-                               "error": f"scenario {sid}: {failed.get(sid, 'not scored by the fast engine')}"})
-                bar.update(1)
-                continue
-            rec = dict(by_id[sid])
-            if "tl_guard_applied" not in rec:  # the same bookkeeping as the official engine's map-based cases
-                reason = tl_guard_reason_from_map(scenario)
-                rec["tl_guard_applied"], rec["tl_guard_reason"] = reason is not None, reason
-            rec.setdefault("score_seconds", per)
-            rec["rollout_fingerprint"] = fp
-            rec["engine"] = "fast"
+        records, errs = _fast_score_batch(batch, config)
+        for err in errs:
+            errors.append(err)
+            bar.update(1)
+        for rec in records:
             store.append(rec)
             bar.update(1)
 
@@ -331,6 +368,103 @@ def _run_fast(
             flush(batch)
             batch = []
     flush(batch)
+
+
+# ------------------------------------------------------------------------------------------- distributed
+# One scenario of a distributed scoring task: where its record is (a shard of the shared data, the record's index
+# and byte offset there), its rollout file and that file's fingerprint. Paths are absolute (workers may run in
+# another working directory).
+ScoreRef = tuple[str, str, int, int, str, str]  # (scenario_id, data file, record index, offset, rollout file, fp)
+
+_GROUP_LOCK = threading.Lock()  # one scoring group at a time per process (the TL guard's bookkeeping is global)
+_GROUP_CONFIGS: dict[str, Any] = {}
+
+
+def score_group(engine: str, config_key: str, refs: Sequence[ScoreRef]) -> dict[str, list]:
+    """What a Dask worker runs: score the scenarios ``refs`` with ``engine``; returns ``{"records", "errors"}``.
+
+    Reads each scenario at its offset (:func:`niva.data.tfrecord.read_record_at`, checksums verified); a record
+    that cannot be read is an error of that scenario, the others are scored. The official engine is loaded once per
+    process (the pool's initializer, :func:`niva.wosac.official.load_worker`)."""
+    from niva.data.tfrecord import read_record_at
+
+    errors: list[dict[str, str]] = []
+    batch: list[tuple[str, bytes, str, str]] = []
+    for sid, data_path, index, offset, rollout_path, fp in refs:
+        try:
+            batch.append((sid, read_record_at(data_path, offset, index), rollout_path, fp))
+        except (OSError, ValueError) as exc:
+            errors.append({"scenario_id": sid, "engine": engine, "error": f"scenario {sid}: {exc}"})
+    records: list[dict[str, Any]] = []
+    with _GROUP_LOCK:
+        if config_key not in _GROUP_CONFIGS:  # a long-lived worker may serve jobs of several configs
+            _GROUP_CONFIGS[config_key] = load_metrics_config(config_key)
+        config = _GROUP_CONFIGS[config_key]
+        if engine == "fast":
+            records, errs = _fast_score_batch(batch, config)
+            errors.extend(errs)
+            for rec in records:
+                rec["worker_pid"] = os.getpid()
+        else:
+            from niva.wosac.official import _worker_score
+
+            for sid, payload, rollout_path, fp in batch:
+                try:
+                    rec = _worker_score(payload, rollout_path, config)
+                except Exception as exc:  # noqa: BLE001 - one bad scenario must not fail its group
+                    errors.append({"scenario_id": sid, "engine": "official", "error": str(exc)})
+                    continue
+                rec["rollout_fingerprint"] = fp
+                rec["engine"] = "official"
+                records.append(rec)
+    return {"records": records, "errors": errors}
+
+
+def _run_distributed(engine: str, refs: Sequence[ScoreRef], store: ScoreStore, config_key: str,
+                     executor: Executor, bar, errors: list[dict[str, str]]) -> None:
+    """Every group of ``refs`` as one task on the cluster; this process appends the records they return."""
+    from concurrent.futures import as_completed
+
+    from niva.wosac.official import load_worker
+
+    initializer, initargs = (None, ()) if engine == "fast" else (load_worker, (config_key, 1))
+    pool = executor.pool(1, initializer=initializer, initargs=initargs, role="score", name=f"score-{engine}")
+    # Groups of up to FAST_BATCH / DASK_OFFICIAL_GROUP scenarios, smaller when that leaves workers idle (a small
+    # job). The fast engine's figures do not depend on how scenarios are batched (bit for bit: tested), so this
+    # changes no number.
+    cap = FAST_BATCH if engine == "fast" else DASK_OFFICIAL_GROUP
+    size = max(1, min(cap, math.ceil(len(refs) / pool.slots)))
+    groups = [list(refs[i : i + size]) for i in range(0, len(refs), size)]
+    try:
+        futures = {pool.submit(score_group, engine, config_key, group,
+                               label=f"{engine} scoring of {len(group)} scenario(s) from {group[0][0]}"): group
+                   for group in groups}
+        for future in as_completed(futures):
+            group = futures[future]
+            try:
+                result = future.result()
+            except TaskFailed as exc:
+                log.error("%s", exc)
+                result = {"records": [], "errors": [{"scenario_id": ref[0], "engine": engine, "error": str(exc)}
+                                                    for ref in group]}
+            for rec in result["records"]:
+                store.append(rec)
+                bar.update(1)
+            for err in result["errors"]:
+                errors.append(err)
+                bar.update(1)
+    except ExecutorLost as exc:
+        pool.close(cancel=True)
+        raise ScoringInterrupted(f"{exc}; {len(store.records)} scenarios are saved in {store.path}") from None
+    except KeyboardInterrupt:
+        pool.close(cancel=True)
+        raise ScoringInterrupted(
+            f"interrupted; {len(store.records)} scenarios are saved in {store.path}; rerun to resume"
+        ) from None
+    except BaseException:
+        pool.close(cancel=True)
+        raise
+    pool.close()
 
 
 def score_dataset(
@@ -345,12 +479,15 @@ def score_dataset(
     sample_seed: int = 0,
     progress: bool = True,
     skip_corrupt: bool = False,
+    executor: Executor | None = None,
 ) -> ScoringResult:
     """Score every scenario of ``data`` that has ``<rollouts_dir>/<scenario_id>.binproto``; resumable.
 
     ``official_sample`` (engine 'both' only): re-score only this fraction (at least 2 scenarios) with the official
     engine - the fast engine's parity evidence for large runs; None re-scores all. ``skip_corrupt``: corrupt records
-    of ``data`` are logged and skipped (neither scored nor counted as missing) instead of raising.
+    of ``data`` are logged and skipped (neither scored nor counted as missing) instead of raising. ``executor``:
+    None / local runs as always (``workers`` official processes here); a distributed one scores groups of scenarios
+    on its cluster (see the module doc).
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
@@ -369,13 +506,15 @@ def score_dataset(
 
     # One pass over the data: which scenarios to score (in data order), which have no rollouts, and which files
     # hold them (the scoring passes below read only those).
+    distributed = executor is not None and executor.distributed
     paths = expand_paths(data)
     selected: list[str] = []
     missing: list[str] = []
     seen: set[str] = set()
     needed_files: list[Path] = []
     duplicates: list[str] = []
-    for path, scenario in iter_scenarios(paths, skip_corrupt):
+    located: dict[str, tuple[str, int, int]] = {}  # distributed: sid -> (absolute data file, record index, offset)
+    for path, index, offset, scenario in _located_scenarios(paths, skip_corrupt):
         sid = scenario.scenario_id
         if sid in seen:
             duplicates.append(sid)  # scored once: a scenario present twice in the data would count double
@@ -385,6 +524,8 @@ def score_dataset(
             missing.append(sid)
             continue
         selected.append(sid)
+        if distributed:
+            located[sid] = (str(Path(path).resolve()), index, offset)
         if not needed_files or needed_files[-1] != path:
             needed_files.append(path)
         if max_scenarios is not None and len(selected) >= max_scenarios:
@@ -425,7 +566,11 @@ def score_dataset(
         bar = _progress(len(targets), f"score[{eng}]", progress)
         bar.update(n_resumed[eng])
         try:
-            if todo:
+            if todo and distributed:
+                refs = [(sid, *located[sid], str(files[sid].resolve()), fingerprints[sid])
+                        for sid in selected if sid in todo]
+                _run_distributed(eng, refs, store, config_key, executor, bar, errors)
+            elif todo:
                 if eng == "official":
                     _run_official(tasks(), store, config_key, workers, bar, errors)
                 else:

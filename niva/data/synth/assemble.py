@@ -56,33 +56,53 @@ def _points(dst, xy: np.ndarray, z: np.ndarray) -> None:
         add(x=x, y=y, z=zz)
 
 
-def build_map(scenario: scenario_pb2.Scenario, net: rn.RoadNetwork, frame: WorldFrame) -> None:
+def _segment_bounds(num_points: int, segment_m: float | None, connector: bool) -> list[int]:
+    """Point indices where a written lane centre is cut (consecutive segments share their end point, as WOMD's)."""
+    if segment_m is None or connector or num_points < 3:
+        return [0, num_points - 1]
+    count = max(1, int(round((num_points - 1) * geo.LANE_SPACING / float(segment_m))))
+    return sorted({int(round(x)) for x in np.linspace(0, num_points - 1, count + 1)})
+
+
+def build_map(scenario: scenario_pb2.Scenario, net: rn.RoadNetwork, frame: WorldFrame,
+              lane_segment_m: float | None = None) -> None:
+    """The map features. ``lane_segment_m``: write each lane centre (but junction connectors, which signals and
+    routes reference) as consecutive segments of about that length, chained by entry/exit lanes, with their
+    neighbours cut at the same points - the way WOMD stores lanes; None writes one feature per lane (default)."""
+    bounds = {lid: _segment_bounds(len(lane.xy), lane_segment_m, lane.connector) for lid, lane in net.lanes.items()}
+    seg_ids = {lid: [lid] + [net.new_id() for _ in range(len(b) - 2)] for lid, b in bounds.items()}
+    kinds = {fid: kind for fid, kind, _ in net.road_lines}
     for lane in net.lanes.values():
-        f = scenario.map_features.add()
-        f.id = lane.id
-        lc = f.lane
-        lc.speed_limit_mph = round(lane.speed_limit * MPS_TO_MPH, 1)
-        lc.type = lane.lane_type
-        lc.interpolating = lane.connector
-        _points(lc.polyline, lane.xy, frame.z(lane.xy))
-        lc.entry_lanes.extend(lane.entry)
-        lc.exit_lanes.extend(lane.exit)
-        last = len(lane.xy) - 1
-        for nb_id, dst in ((lane.left, lc.left_neighbors), (lane.right, lc.right_neighbors)):
-            if nb_id is None:
-                continue
-            nb = dst.add()
-            nb.feature_id = nb_id
-            nb.self_start_index, nb.self_end_index = 0, last
-            nb.neighbor_start_index, nb.neighbor_end_index = 0, len(net.lanes[nb_id].xy) - 1
-        kinds = {fid: kind for fid, kind, _ in net.road_lines}
-        for line_id, dst in ((lane.left_line, lc.left_boundaries), (lane.right_line, lc.right_boundaries)):
-            if line_id is None:
-                continue
-            b = dst.add()
-            b.lane_start_index, b.lane_end_index = 0, last
-            b.boundary_feature_id = line_id
-            b.boundary_type = kinds[line_id]
+        cuts, ids = bounds[lane.id], seg_ids[lane.id]
+        for k, fid in enumerate(ids):
+            lo, hi = cuts[k], cuts[k + 1]
+            xy = lane.xy[lo : hi + 1]
+            f = scenario.map_features.add()
+            f.id = fid
+            lc = f.lane
+            lc.speed_limit_mph = round(lane.speed_limit * MPS_TO_MPH, 1)
+            lc.type = lane.lane_type
+            lc.interpolating = lane.connector
+            _points(lc.polyline, xy, frame.z(xy))
+            lc.entry_lanes.extend([seg_ids[e][-1] for e in lane.entry] if k == 0 else [ids[k - 1]])
+            lc.exit_lanes.extend([seg_ids[x][0] for x in lane.exit] if k == len(ids) - 1 else [ids[k + 1]])
+            last = len(xy) - 1
+            for nb_id, dst in ((lane.left, lc.left_neighbors), (lane.right, lc.right_neighbors)):
+                if nb_id is None:
+                    continue
+                nb_cuts, nb_ids = bounds[nb_id], seg_ids[nb_id]
+                j = k if nb_cuts == cuts else min(k, len(nb_ids) - 1)
+                nb = dst.add()
+                nb.feature_id = nb_ids[j]
+                nb.self_start_index, nb.self_end_index = 0, last
+                nb.neighbor_start_index, nb.neighbor_end_index = 0, nb_cuts[j + 1] - nb_cuts[j]
+            for line_id, dst in ((lane.left_line, lc.left_boundaries), (lane.right_line, lc.right_boundaries)):
+                if line_id is None:
+                    continue
+                b = dst.add()
+                b.lane_start_index, b.lane_end_index = 0, last
+                b.boundary_feature_id = line_id
+                b.boundary_type = kinds[line_id]
     for fid, kind, xy in net.road_lines:
         f = scenario.map_features.add()
         f.id = fid
@@ -96,7 +116,7 @@ def build_map(scenario: scenario_pb2.Scenario, net: rn.RoadNetwork, frame: World
     for fid, lanes, pos in net.stop_signs:
         f = scenario.map_features.add()
         f.id = fid
-        f.stop_sign.lane.extend(lanes)
+        f.stop_sign.lane.extend(seg_ids[lid][-1] if lid in seg_ids else lid for lid in lanes)
         f.stop_sign.position.x, f.stop_sign.position.y = float(pos[0]), float(pos[1])
         f.stop_sign.position.z = float(frame.z(pos[None])[0])
     for group, attr in ((net.crosswalks, "crosswalk"), (net.speed_bumps, "speed_bump"), (net.driveways, "driveway")):
@@ -140,6 +160,7 @@ def assemble(
     rng: np.random.Generator,
     scenario_id: str,
     noise: bool = True,
+    lane_segment_m: float | None = None,
 ) -> tuple[scenario_pb2.Scenario, list[dict]]:
     frame = WorldFrame(rng)
     net.transform(frame.theta, frame.offset)
@@ -230,7 +251,7 @@ def assemble(
                         best, pair = d, (a, b)
         if pair is not None and best < 15.0:
             scenario.objects_of_interest.extend([int(ids[pair[0]]), int(ids[pair[1]])])
-    build_map(scenario, net, frame)
+    build_map(scenario, net, frame, lane_segment_m)
     build_signals(scenario, net, frame)
 
     rows = []

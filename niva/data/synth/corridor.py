@@ -46,10 +46,12 @@ def _section(net: rn.RoadNetwork, ref: np.ndarray, n_f: int, n_b: int, width: fl
     return fwd, bwd
 
 
-def build_multilane(rng: np.random.Generator, small: bool = False) -> rn.RoadNetwork:
+def build_multilane(rng: np.random.Generator, small: bool = False, scale: float = 1.0) -> rn.RoadNetwork:
     net = rn.RoadNetwork(template="multilane")
     width = float(rng.uniform(3.3, 3.9))
     length = float(rng.uniform(90, 110) if small else rng.uniform(170, 230))
+    if scale != 1.0:
+        length *= scale
     curved = rng.random() < 0.6
     speed = float(rng.choice([15.6, 17.9]))  # 35 / 40 mph
     n_f = 2 if small else int(rng.choice([2, 2, 3]))
@@ -91,11 +93,13 @@ def build_multilane(rng: np.random.Generator, small: bool = False) -> rn.RoadNet
     return net
 
 
-def build_merge(rng: np.random.Generator, small: bool = False) -> rn.RoadNetwork:
+def build_merge(rng: np.random.Generator, small: bool = False, scale: float = 1.0) -> rn.RoadNetwork:
     """Main road (forward lanes split in three sections) and an on-ramp feeding an acceleration lane on the right."""
     net = rn.RoadNetwork(template="merge")
     width = float(rng.uniform(3.4, 3.9))
     length = float(rng.uniform(110, 130) if small else rng.uniform(180, 230))
+    if scale != 1.0:
+        length *= scale
     speed = float(rng.choice([15.6, 17.9]))  # 35 / 40 mph
     n_f = 1 if small else int(rng.choice([1, 2, 2, 3]))
     n_b = 0 if small else int(rng.choice([0, 1, 2]))

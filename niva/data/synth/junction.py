@@ -116,8 +116,9 @@ def _best_connector(net: rn.RoadNetwork, p0, h0, p1, h1, movement: str) -> np.nd
     return best
 
 
-def build_junction(rng: np.random.Generator, kind: str, small: bool = False) -> rn.RoadNetwork:
-    """``kind``: "four_way" (signalised) or "t_junction" (stop signs on the minor arm)."""
+def build_junction(rng: np.random.Generator, kind: str, small: bool = False, scale: float = 1.0) -> rn.RoadNetwork:
+    """``kind``: "four_way" (signalised) or "t_junction" (stop signs on the minor arm). ``scale`` multiplies the arm
+    lengths (the WOMD-sized profile; 1.0 draws exactly the default maps)."""
     net = rn.RoadNetwork(template=kind)
     width = float(rng.uniform(3.3, 3.9))
     fillet = float(rng.uniform(6.0, 12.0))
@@ -136,6 +137,9 @@ def build_junction(rng: np.random.Generator, kind: str, small: bool = False) -> 
         counts = [main, main, 1 if small else int(rng.choice([1, 1, 2]))]
     order = np.argsort(np.mod(angles, 2 * np.pi))
     arm_len = (lambda: float(rng.uniform(35, 45))) if small else (lambda: float(rng.uniform(50, 80)))
+    if scale != 1.0:
+        drawn = arm_len
+        arm_len = lambda: drawn() * scale  # noqa: E731 - the same draws, longer arms
     arms = [Arm(i, float(np.mod(angles[k], 2 * np.pi)), counts[k], counts[k], arm_len()) for i, k in enumerate(order)]
     is_stem = [kind == "t_junction" and order[i] == 2 for i in range(len(arms))]
     na = len(arms)

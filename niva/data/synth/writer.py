@@ -41,6 +41,11 @@ PROFILES: dict[str, dict] = {
     "default": {"training": 1000, "validation": 64, "testing": 32, "options": {"min_agents": 12, "max_agents": 40}},
     # real training experiments (about 2 CPU-hours at 0.1-0.2 s per scenario; use --workers)
     "large": {"training": 50000, "validation": 1000, "testing": 500, "options": {"min_agents": 12, "max_agents": 64}},
+    # WOMD-sized scenes for benchmarks (`make bench-scale`): 2.5x longer roads holding ~45-90 sim agents (mean ~60),
+    # lane centres written as ~8 m segments as WOMD stores them (~130-350 lane features, mean ~190), ~430 m across;
+    # ~1.2 s per scenario to generate
+    "womd": {"training": 256, "validation": 128, "testing": 64,
+             "options": {"min_agents": 100, "max_agents": 128, "map_scale": 2.5, "lane_segment_m": 8.0}},
 }
 
 
