@@ -227,17 +227,20 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
     # ---- 1. agents
     t0 = time.perf_counter()
     key = {**base_key, "stage": "agents_train", "train_scenarios": settings.train_scenarios, "max_scenarios": None}
-    got = cache.get("agents_train", key)
-    if got is None:
-        bar = _bar(settings.train_scenarios, "q(z), q(b) on training", settings.progress)
-        table = collect_agents(model, _iter_split(settings.data, "training", settings.skip_corrupt, False,
-                                                  settings.train_scenarios),
-                               truth=load_truth(latents / "training.parquet"),
-                               min_future_steps=settings.min_future_steps, batch_size=settings.batch_size,
-                               progress=bar)
-        bar.close()
-        got = cache.put("agents_train", key, table.to_arrays())
-    train = AgentTable.from_arrays(got)
+    def agents(stage: str, key: dict, split: str, scenarios, total: int) -> AgentTable:
+        """The stage's per-agent table (q(z), q(b), speeds, truth) from the cache, or computed and cached."""
+        got = cache.get(stage, key)
+        if got is None:
+            bar = _bar(total, f"q(z), q(b) on {split}", settings.progress)
+            table = collect_agents(model, scenarios, truth=load_truth(latents / f"{split}.parquet"),
+                                   min_future_steps=settings.min_future_steps, batch_size=settings.batch_size,
+                                   progress=bar)
+            bar.close()
+            got = cache.put(stage, key, table.to_arrays())
+        return AgentTable.from_arrays(got)
+
+    train_scenarios = _iter_split(settings.data, "training", settings.skip_corrupt, False, settings.train_scenarios)
+    train = agents("agents_train", key, "training", train_scenarios, settings.train_scenarios)
     timings["agents_train"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -247,15 +250,7 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
     protos = [p for p, _ in val_pairs]
     arrays = [a for _, a in val_pairs]
     key = {**base_key, "stage": "agents_val"}
-    got = cache.get("agents_val", key)
-    if got is None:
-        bar = _bar(len(arrays), "q(z), q(b) on validation", settings.progress)
-        table = collect_agents(model, arrays, truth=load_truth(latents / "validation.parquet"),
-                               min_future_steps=settings.min_future_steps, batch_size=settings.batch_size,
-                               progress=bar)
-        bar.close()
-        got = cache.put("agents_val", key, table.to_arrays())
-    val = AgentTable.from_arrays(got)
+    val = agents("agents_val", key, "validation", arrays, len(arrays))
     timings["agents_val"] = time.perf_counter() - t0
     if len(val) == 0:
         raise StudyError(f"{settings.data}/validation: no vehicle or cyclist with >= {settings.min_future_steps} "

@@ -38,6 +38,7 @@ import warnings
 import zlib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, wait
+from contextlib import contextmanager
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -231,6 +232,26 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="scen", disable=not enabled, dynamic_ncols=True)
 
 
+@contextmanager
+def _closing(pool, store: ScoreStore):
+    """Close a scoring pool: normally when its block ends, at once (cancelling what is queued) on an error. An
+    interruption or a lost cluster becomes :class:`ScoringInterrupted`, saying how much is saved for the resume."""
+    try:
+        yield pool
+    except ExecutorLost as exc:
+        pool.close(cancel=True)
+        raise ScoringInterrupted(f"{exc}; {len(store.records)} scenarios are saved in {store.path}") from None
+    except KeyboardInterrupt:
+        pool.close(cancel=True)
+        raise ScoringInterrupted(
+            f"interrupted; {len(store.records)} scenarios are saved in {store.path}; rerun to resume"
+        ) from None
+    except BaseException:
+        pool.close(cancel=True)
+        raise
+    pool.close()
+
+
 def _run_official(
     tasks: Iterator[tuple[str, bytes, Path, str]], store: ScoreStore, config: str, workers: int,
     bar, errors: list[dict[str, str]], on_record: Callable[[dict], None] | None = None,
@@ -240,7 +261,7 @@ def _run_official(
     in_flight: dict = {}
     max_in_flight = 2 * max(1, workers)
     pool = OfficialScorerPool(config, workers)
-    try:
+    with _closing(pool, store):
         exhausted = False
         while in_flight or not exhausted:
             while not exhausted and len(in_flight) < max_in_flight:
@@ -272,15 +293,6 @@ def _run_official(
                 if on_record:
                     on_record(rec)
                 bar.update(1)
-    except KeyboardInterrupt:
-        pool.close(cancel=True)
-        raise ScoringInterrupted(
-            f"interrupted; {len(store.records)} scenarios are saved in {store.path}; rerun to resume"
-        ) from None
-    except BaseException:
-        pool.close(cancel=True)
-        raise
-    pool.close()
 
 
 def load_fast_engine():
@@ -435,7 +447,7 @@ def _run_distributed(engine: str, refs: Sequence[ScoreRef], store: ScoreStore, c
     cap = FAST_BATCH if engine == "fast" else DASK_OFFICIAL_GROUP
     size = max(1, min(cap, math.ceil(len(refs) / pool.slots)))
     groups = [list(refs[i : i + size]) for i in range(0, len(refs), size)]
-    try:
+    with _closing(pool, store):
         futures = {pool.submit(score_group, engine, config_key, group,
                                label=f"{engine} scoring of {len(group)} scenario(s) from {group[0][0]}"): group
                    for group in groups}
@@ -453,18 +465,6 @@ def _run_distributed(engine: str, refs: Sequence[ScoreRef], store: ScoreStore, c
             for err in result["errors"]:
                 errors.append(err)
                 bar.update(1)
-    except ExecutorLost as exc:
-        pool.close(cancel=True)
-        raise ScoringInterrupted(f"{exc}; {len(store.records)} scenarios are saved in {store.path}") from None
-    except KeyboardInterrupt:
-        pool.close(cancel=True)
-        raise ScoringInterrupted(
-            f"interrupted; {len(store.records)} scenarios are saved in {store.path}; rerun to resume"
-        ) from None
-    except BaseException:
-        pool.close(cancel=True)
-        raise
-    pool.close()
 
 
 def score_dataset(
