@@ -16,8 +16,8 @@ from niva.data.features import collate, scene_features
 from niva.data.scenario import scenario_from_proto
 from niva.model.actions import actions_to_world
 from niva.model.config import NivaConfig
-from niva.sim.road_guard import (_box_offroad, keep_on_road, road_edge_segments, segments_from_polylines,
-                                 signed_edge_distance)
+from niva.sim.road_guard import (_box_offroad, keep_on_road, road_edge_segments, scene_edge_segments,
+                                 segments_from_polylines, signed_edge_distance)
 from niva.sim.sampler import SamplerOptions
 
 # one straight edge along +x at y = 0: the road is on its left (y > 0), as WOMD orients road edges
@@ -85,6 +85,18 @@ def test_road_edges_of_a_scene_in_the_model_frame():
     assert int(segs.has_prev.sum()) == int(segs.valid.sum()) - 1  # one polyline: every segment but the first
     d = _box_offroad(batch.pose[:, :, 10], batch.size[..., :2], segs)
     assert (d[on] < 0).all()
+
+
+def test_full_map_edges_equal_the_token_edges_where_both_exist():
+    arr = scenario_from_proto(full_scenario())
+    batch = collate([scene_features(arr, tiny_config())])
+    full = scene_edge_segments([arr.map], batch.origin)
+    tokens = road_edge_segments(batch)
+    assert abs((full.end - full.start).norm(dim=-1)[full.valid].sum().item() - 30.0) < 1e-3
+    probe = batch.pose[:, :, 10, :2]  # same sides and distances from either source
+    assert torch.allclose(signed_edge_distance(probe, full), signed_edge_distance(probe, tokens), atol=1e-3)
+    two = scene_edge_segments([arr.map, arr.map], batch.origin.repeat(2, 1))
+    assert two.start.shape[0] == 2 and torch.equal(two.valid[0], two.valid[1])
 
 
 def test_off_by_default_and_a_sampling_field():

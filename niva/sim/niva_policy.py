@@ -176,6 +176,11 @@ class NivaPolicy(Policy):
             controls = Controls(*(None if c is None else c.to(self.device) for c in
                                   (controls.intention, controls.style, controls.style_mask)))
         state = sampler.start(nb, [int(s) for s in seeds], controls=controls)
+        if sampler.options.road_guard:  # the whole map's road edges, not only those among the model's map tokens
+            from niva.sim.road_guard import scene_edge_segments
+
+            edges = scene_edge_segments([arr.map for arr in batch.scenarios], nb.origin)
+            state = dataclasses.replace(state, road_edges=edges.repeat_rows(num_rollouts))
         return {"sampler": sampler, "state": state, "rows": torch.from_numpy(index).to(self.device),
                 "origin": nb.origin.double(), "num_lanes": [s.sig_pose.shape[0] for s in scenes]}
 

@@ -82,7 +82,7 @@ def road_edge_segments(batch: NivaBatch) -> EdgeSegments:
 
 
 def segments_from_polylines(polylines: list[torch.Tensor]) -> EdgeSegments:
-    """One row of :class:`EdgeSegments` from road-edge polylines [L,2] in any frame (tests, world-frame checks)."""
+    """One row of :class:`EdgeSegments` from road-edge polylines [L,2] (one frame), each polyline open-ended."""
     start = torch.cat([p[:-1] for p in polylines])[None].float()
     end = torch.cat([p[1:] for p in polylines])[None].float()
     S = start.shape[1]
@@ -97,6 +97,34 @@ def segments_from_polylines(polylines: list[torch.Tensor]) -> EdgeSegments:
     nxt = torch.arange(S) + 1
     return EdgeSegments(start, end, torch.ones(1, S, dtype=torch.bool), start[:, prev.clamp(min=0)],
                         end[:, nxt.clamp(max=S - 1)], ~first[None], ~last[None])
+
+
+def scene_edge_segments(maps, origins: torch.Tensor) -> EdgeSegments:
+    """The FULL road-edge polylines of each scene's map (``MapPolylines``, world frame) in the model frame (minus
+    ``origins`` [B, >=2]), rows padded to the longest. Why: the model's map tokens are only the nearest
+    ``max_map_tokens`` of a scene (256 in the CPU profile), which can leave half of a large scene's road edges out;
+    the policy, which has the whole scenario, hands the sampler these instead."""
+    from niva.data.scenario import MapType
+
+    rows = []
+    for m, origin in zip(maps, origins):
+        polys = []
+        for f in range(m.num_features):
+            if m.feature_type[f] == MapType.ROAD_EDGE and m.start[f + 1] - m.start[f] >= 2:
+                pts = torch.as_tensor(m.points[m.start[f]: m.start[f + 1], :2], dtype=torch.float64)
+                polys.append((pts - origin[:2].double().cpu()).float())
+        rows.append(segments_from_polylines(polys) if polys else None)
+    S = max([1] + [r.start.shape[1] for r in rows if r is not None])
+
+    def pad(r: EdgeSegments | None) -> EdgeSegments:
+        if r is None:
+            z2, zb = torch.zeros(1, S, 2), torch.zeros(1, S, dtype=torch.bool)
+            return EdgeSegments(z2, z2, zb, z2, z2, zb, zb)
+        n = S - r.start.shape[1]
+        return EdgeSegments(*(torch.nn.functional.pad(x, (0, 0, 0, n) if x.dim() == 3 else (0, n)) for x in r))
+
+    padded = [pad(r) for r in rows]
+    return EdgeSegments(*(torch.cat(xs).to(origins.device) for xs in zip(*padded)))
 
 
 def box_corners(pose: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
