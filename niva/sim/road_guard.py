@@ -24,6 +24,7 @@ from typing import NamedTuple
 import torch
 
 from niva.data.features import MAP_COORD_SCALE, NivaBatch, road_edge_token_mask
+from niva.model.actions import actions_to_world
 
 # heading nudges (rad) and step scales tried; cost |nudge| / 0.03 + 4 (1 - scale), standing still last
 _NUDGES = (0.0, 0.03, -0.03, 0.06, -0.06, 0.12, -0.12, 0.25, -0.25)
@@ -206,8 +207,6 @@ def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tens
 
     Cost: one centre-to-edge distance per agent; the box corners are only checked for agents whose centre is within
     reach of an edge this step (half the box diagonal + the step + the tolerance)."""
-    from niva.model.actions import actions_to_world
-
     if not bool(apply.any()) or not bool(segs.valid.any()):
         return action
     size = size[..., :2]
