@@ -31,13 +31,14 @@ SCHEDULER ?=
 RESOURCES ?=
 SCORING_RESOURCES ?=
 
-.PHONY: help setup test data eval-val submit-test train bench-rollout bench-metrics bench-synth \
+.PHONY: help setup test lint data eval-val submit-test train bench-rollout bench-metrics bench-synth \
         ablation-neighbors ablation-data-ratio ablation-blocks ablations clean
 
 help:
 	@echo "NIVA-Sim targets:"
 	@echo "  make setup            create $(VENV) and install the pinned stack (TORCH_SPEC=... for CUDA)"
 	@echo "  make test             the test suite (creates the venv if missing)"
+	@echo "  make lint             ruff check of niva, tests and bench (rules in pyproject.toml; CI runs it first)"
 	@echo "  make data             generate the default synthetic WOMD-format data set into $(DATA)"
 	@echo "  make eval-val         roll out every policy on validation, score (official WOSAC 2024), tabulate"
 	@echo "  make submit-test      roll out POLICY on the test split and write a validated archive in submissions/"
@@ -49,7 +50,7 @@ help:
 	@echo "  make bench-scale      executor scaling: local vs Dask 1 / 2 workers + a 44,920-scenario projection -> reports/bench/scale.json (QUICK=1: smoke run)"
 	@echo "  make control-study    intention / style control vs the synthetic ground truth -> reports/control/ (QUICK=1: smoke run)"
 	@echo "Variables: WOMD=DIR POLICIES=a,b POLICY=name CONFIG=2024|2025|path ROLLOUTS=32 WORKERS=n"
-	@echo "           MAX_SCENARIOS=n ENGINE=official|fast|both OUT=DIR CHECKPOINT=path PROFILE=quick|paper"
+	@echo "           MAX_SCENARIOS=n ENGINE=official|fast|both OUT=DIR CHECKPOINT=path PROFILE=quick|standard|paper"
 	@echo "           EXECUTOR=local|dask SCHEDULER=tcp://host:8786|local:N RESOURCES=GPU=1 SCORING_RESOURCES=CPU=1"
 
 $(STAMP): requirements.txt pyproject.toml
@@ -65,6 +66,9 @@ setup: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+
+lint: $(STAMP)
+	$(PY) -m ruff check niva tests bench
 
 # Optional arguments shared by the jobs; empty variables add nothing.
 EXEC_ARGS = --executor $(EXECUTOR) $(if $(SCHEDULER),--scheduler $(SCHEDULER)) \
@@ -107,7 +111,9 @@ ablation-data-ratio: $(STAMP)
 ablation-blocks: $(STAMP)
 	$(NIVA) ablation bench/ablations/blocks.yaml --profile $(PROFILE) $(EXEC_ARGS)
 
-ablations: ablation-neighbors ablation-data-ratio ablation-blocks
+# data ratio first: with PROFILE=standard its small models train beside the seed-1 default model that all three
+# jobs share (the other two then find it cached)
+ablations: ablation-data-ratio ablation-neighbors ablation-blocks
 
 # Executor scaling (README "Running on a cluster"): local pools vs Dask local:1 / local:2 on WOMD-sized synthetic
 # scenes, one run, plus the projection model; QUICK=1 is a smoke run (-> reports/bench/scale-quick.json).

@@ -20,7 +20,7 @@ import numpy as np
 from waymo_open_dataset.protos import scenario_pb2
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from data_fixtures import add_signals, make_track  # noqa: E402
+from scenario_builder import add_signals, make_track, two_signal_lanes  # noqa: E402
 
 from niva.data.cache_file import ShardReader, ShardWriter  # noqa: E402
 from niva.data.scenario import resample_polylines, scenario_from_proto  # noqa: E402
@@ -39,7 +39,7 @@ def womd_sized_scenario(seed: int = 0) -> scenario_pb2.Scenario:
         x0, y0 = rng.uniform(-200, 200, 2)
         for k in range(80):
             line.add(x=x0 + 0.5 * k, y=y0 + math.sin(k / 10), z=0.0)
-    add_signals(sc, 91)
+    add_signals(sc, two_signal_lanes(91))
     return sc
 
 

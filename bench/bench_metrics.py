@@ -19,7 +19,6 @@ import json
 import multiprocessing as mp
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,10 +31,9 @@ sys.path.insert(0, str(ROOT))
 
 def build_submissions(n_scenarios: int, rollouts: int, noise: float, seed: int):
     """[(policy, scenario proto, ScenarioRollouts proto)] for both policies, scenario-major."""
-    from tqdm import tqdm
-
     from niva.data.scenario import scenario_from_proto
     from niva.data.synth import generate_scenario
+    from niva.progress import progress_bar
     from niva.sim.baselines import ConstantVelocityPolicy
     from niva.sim.batch import build_batch
     from niva.sim.runner import simulate_batch
@@ -44,7 +42,7 @@ def build_submissions(n_scenarios: int, rollouts: int, noise: float, seed: int):
     policies = {"constant-velocity": ConstantVelocityPolicy(0.0),
                 f"constant-velocity-noisy{noise:g}": ConstantVelocityPolicy(noise)}
     out = []
-    for i in tqdm(range(n_scenarios), desc="scenarios + rollouts", unit="scenario"):
+    for i in progress_bar(range(n_scenarios), desc="scenarios + rollouts", unit="scenario"):
         scenario, _ = generate_scenario(seed, "validation", i)
         batch = build_batch([scenario_from_proto(scenario)], [seed * 1000 + i])
         for name, policy in policies.items():
@@ -54,18 +52,11 @@ def build_submissions(n_scenarios: int, rollouts: int, noise: float, seed: int):
 
 
 def _status_mb(field: str) -> float:
-    """VmRSS / VmHWM of this process in MB (VmHWM: peak RSS since exec or since ``_reset_peak``)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return float(line.split()[1]) / 1024
-    return float("nan")
+    """VmRSS / VmHWM of this process in MB (VmHWM: peak RSS since exec or since ``reset_peak_rss``)."""
+    from niva.memory import status_bytes
 
-
-def _reset_peak() -> None:
-    try:  # Linux: writing 5 to clear_refs resets the peak-RSS counter (VmHWM) to the current RSS
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        pass
+    value = status_bytes(field)
+    return float("nan") if value is None else value / 2**20
 
 
 def _official_child(payloads: list[tuple[bytes, bytes]], config: str, queue) -> None:
@@ -105,13 +96,14 @@ def run_official(pairs, config: str) -> dict:
 def run_fast(pairs, config: str, device: str | None, repeats: int) -> dict:
     import torch
 
+    from niva.memory import reset_peak_rss
     from niva.wosac.fast import score_scenarios
 
     scenarios, rollouts = [sc for _, sc, _ in pairs], [ro for _, _, ro in pairs]
     score_scenarios(scenarios[:2], rollouts[:2], config, device=device)  # warm-up (allocator, kernels)
     if device and device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    _reset_peak()
+    reset_peak_rss()
     base_rss = _status_mb("VmRSS")
     walls, cpus, rows = [], [], None
     for _ in range(repeats):
@@ -126,13 +118,6 @@ def run_fast(pairs, config: str, device: str | None, repeats: int) -> dict:
     if device and device.startswith("cuda"):
         out["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     return out
-
-
-def _git(*args: str) -> str:
-    try:
-        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,10 +137,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from niva.atomic import atomic_write_text
+    from niva.devices import resolve_device
     from niva.wosac.fast import compare
     from niva.wosac.fast.parity import format_report
 
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    device = str(resolve_device(args.device))
     pairs = build_submissions(args.scenarios, args.rollouts, args.noise, args.seed)
     subset = pairs[: args.official_subset]
     print(f"fast engine: {len(pairs)} submissions ({args.scenarios} scenarios x 2 policies) on {device}", flush=True)
@@ -176,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     n_fast = len(pairs)
     fast_s = fast["wall_s"] / n_fast
     fast_sub_s = fast_subset["wall_s"] / max(len(subset), 1)
+    from niva.git_state import git_state
+
+    git = git_state(ROOT)
     doc = {
         "config": args.config,
         "n_scenarios": args.scenarios,
@@ -196,8 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "cpu_count": os.cpu_count(), "torch": torch.__version__,
                     "load_average_at_end": os.getloadavg()},
-        "commit": _git("rev-parse", "HEAD"),
-        "worktree_dirty": bool(_git("status", "--porcelain")),
+        "commit": git.commit or "unknown",
+        "worktree_dirty": bool(git.dirty),
     }
     if "peak_cuda_mb" in fast:
         doc["fast_peak_cuda_mb"] = fast["peak_cuda_mb"]

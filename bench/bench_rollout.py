@@ -30,7 +30,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -41,6 +40,8 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from niva.data.features import SceneFeatures, collate, scene_features  # noqa: E402
+from niva.devices import resolve_device  # noqa: E402
+from niva.git_state import git_state  # noqa: E402
 from niva.model.config import NivaConfig  # noqa: E402
 from niva.model.niva import Niva  # noqa: E402
 from niva.sim.sampler import ClosedLoopSampler, SamplerOptions, auto_rows_per_call  # noqa: E402
@@ -60,7 +61,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "generator's)")
     p.add_argument("--rollouts", type=int, default=32)
     p.add_argument("--steps", type=int, default=80)
-    p.add_argument("--reencode-steps", type=int, default=None, help="steps timed for (b) (default: 20 on CPU, all on GPU)")
+    p.add_argument("--reencode-steps", type=int, default=None,
+                   help="steps timed for (b) (default: 20 on CPU, all on GPU)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: 1 on CPU - on a shared 2-core box torch's pool only adds "
                         "contention - and torch's default on GPU)")
@@ -92,7 +94,7 @@ def load_model(spec: str, device: torch.device) -> tuple[Niva, str]:
     if spec in ("cpu", "paper", "tiny"):
         torch.manual_seed(0)
         return Niva(NivaConfig.profile(spec)).to(device).eval(), f"profile {spec} (random init)"
-    from niva.model.train import load_checkpoint
+    from niva.model.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(spec, map_location=device)
     return model.eval(), f"checkpoint {spec}"
@@ -111,20 +113,10 @@ def timed(fn, device) -> float:
     return time.perf_counter() - t0
 
 
-def git_commit() -> dict:
-    def git(*a):
-        try:
-            return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
-    return {"commit": git("rev-parse", "HEAD") or None, "dirty": bool(git("status", "--porcelain"))}
-
-
 def machine(device: torch.device) -> dict:
     cpu = ""
     try:
-        cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
+        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
     except (OSError, StopIteration):
         pass
     info = {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
@@ -143,8 +135,7 @@ def loadavg() -> list[float] | None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    device = torch.device("cuda" if (args.device == "auto" and torch.cuda.is_available()) else
-                          ("cpu" if args.device == "auto" else args.device))
+    device = resolve_device(args.device)
     gpu = device.type == "cuda"
     if args.threads or not gpu:
         torch.set_num_threads(args.threads or 1)
@@ -189,7 +180,8 @@ def main(argv=None) -> int:
         return lambda: [s.sample_sequential(b1, [seed]) for b1, seed in zip(one, seeds)]
 
     # (b) re-encodes [rows, N, T, n_map, D] tensors: chunk its rows so that they stay ~1 GB on a GPU (memory only)
-    rows_b = rows if rows is not None else max(1, (1 << 28) // max(1, N * (cfg.num_history + T) * cfg.n_map * cfg.d_model))
+    rows_b = rows if rows is not None else \
+        max(1, (1 << 28) // max(1, N * (cfg.num_history + T) * cfg.n_map * cfg.d_model))
 
     timed(run(dataclasses.replace(base, num_steps=2)), device)  # warm-up (allocator, kernels)
     res: dict = {}
@@ -201,7 +193,10 @@ def main(argv=None) -> int:
         runs_c.append(timed(run_c, device))
     t_a, t_c = statistics.median(runs_a), statistics.median(runs_c)
     res["a_cached_batched"] = 1000.0 * t_a / B
-    spread = lambda xs: f"  (runs: {', '.join(f'{1000 * x / B:.0f}' for x in xs)})" if len(xs) > 1 else ""
+
+    def spread(xs: list[float]) -> str:
+        return f"  (runs: {', '.join(f'{1000 * x / B:.0f}' for x in xs)})" if len(xs) > 1 else ""
+
     print(f"(a) cached, batched        : {res['a_cached_batched']:10.1f} ms/scenario{spread(runs_a)}", flush=True)
     if rows is not None and rows < B * R:
         t_a1 = timed(run(dataclasses.replace(base, rows_per_call=None)), device)
@@ -220,7 +215,8 @@ def main(argv=None) -> int:
     print(f"(b) re-encoding the past   : {res['b_reencode']:10.1f} ms/scenario for {label}", flush=True)
     sp_b = t_b / t_a_short
     sp_c = t_c / t_a
-    print(f"speed-up of (a) vs (b): {sp_b:6.2f}x  (target >= 5x){'  [lower bound: first ' + str(T_b) + ' steps]' if T_b < T else ''}")
+    bound = f"  [lower bound: first {T_b} steps]" if T_b < T else ""
+    print(f"speed-up of (a) vs (b): {sp_b:6.2f}x  (target >= 5x){bound}")
     print(f"speed-up of (a) vs (c): {sp_c:6.2f}x  (target >= 10x)")
 
     grid = []
@@ -253,7 +249,7 @@ def main(argv=None) -> int:
         "scenario_ids": [s.scenario_id for s in scenes],
         "rows_per_call": rows, "rows_per_call_reencode": rows_b,
         "model": model_desc, "num_parameters": model.num_parameters(), "config": cfg.to_dict(),
-        "machine": machine(device), "load_average_end": loadavg(), **git_commit(),
+        "machine": machine(device), "load_average_end": loadavg(), **git_state(ROOT).as_dict(),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "paper_reference": {"ms_per_scenario_128_5": PAPER_MS_128_5, "note": "published GPU figure, not ours"},
     }

@@ -44,19 +44,26 @@ def main() -> int:
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--max-scenarios", type=int, default=64)
     ap.add_argument("--rollouts", type=int, default=32)
+    # one ablation cell (bench/ablations/gpu_one_cell.sh): its resolved config, data ratio and neighbourhood
+    ap.add_argument("--config", type=Path, default=None,
+                    help="a resolved NivaConfig YAML to train instead of --profile (+ levers)")
+    ap.add_argument("--data-ratio", type=float, default=1.0)
+    ap.add_argument("--n-map", type=int, default=None, help="the rollouts' N_map (default: the config's)")
+    ap.add_argument("--n-agent", type=int, default=None, help="the rollouts' N_agent (default: the config's)")
     args = ap.parse_args()
 
     from niva.data.cache import ScenarioCache
     from niva.data.features import collate, scene_features
+    from niva.model.checkpoint import load_checkpoint
     from niva.model.config import NivaConfig
     from niva.model.provenance import export
-    from niva.model.train import load_checkpoint, train
+    from niva.model.train import train
     from niva.sim.rollouts import Rollouts
     from niva.sim.sampler import ClosedLoopSampler, SamplerOptions
     from niva.wosac.diagnose import diagnose, diagnose_markdown
 
-    cfg = NivaConfig.profile(args.profile)
-    if not args.paper_choices:
+    cfg = NivaConfig.from_yaml(args.config) if args.config else NivaConfig.profile(args.profile)
+    if not args.paper_choices and not args.config:
         cfg = cfg.replace(**OURS)
     cfg = cfg.replace(max_steps=args.steps, batch_size=args.batch_size, eval_every=max(1, args.steps // 4),
                       finetune_steps=min(cfg.finetune_steps, max(0, args.steps // 10)),
@@ -64,7 +71,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     res = train(cfg, train_cache=args.train_cache, val_cache=args.val_cache, out_dir=args.out / "run",
-                device=args.device, tensorboard=False, progress=False,
+                device=args.device, tensorboard=False, progress=False, data_ratio=args.data_ratio,
                 provenance={"command": "python bench/gpu_paper.py " + " ".join(sys.argv[1:]),
                             "data": {"kind": "cache", "path": str(args.train_cache)}})
     train_s = time.time() - t0
@@ -75,7 +82,8 @@ def main() -> int:
     sampler = ClosedLoopSampler(model, SamplerOptions(num_rollouts=args.rollouts, noise=cfg.sample_noise,
                                                       noise_scale=cfg.sample_temperature,
                                                       constraints=cfg.sample_constraints,
-                                                      safety_gap=cfg.sample_safety_gap))
+                                                      safety_gap=cfg.sample_safety_gap,
+                                                      n_map=args.n_map, n_agent=args.n_agent))
     arrays, rollouts, ms = [], {}, []
     for i in range(n):
         arr = val[i]

@@ -7,10 +7,10 @@
 
 A variant is ``NAME=CHECKPOINT[:key=value,...]`` with ``NivaPolicy`` keyword arguments (``noise``,
 ``noise_scale``, ``constraints``, ``n_map``, ``n_agent``) and ``policy=niva-oracle-latents`` for the oracle that
-takes every agent's latents from its logged future. Constant velocity and log replay are scored in the same run (``--no-baselines``
-leaves them out). Every row: the WOSAC 2024 buckets from the fast engine (held to the official one), the rates,
-and from ``niva.wosac.diagnose`` the stationary-agent drift and the share of looping rollouts. Resumable: rollouts
-and scores already in OUT are reused. Writes ``OUT/levers.json`` and ``OUT/levers.md``.
+takes every agent's latents from its logged future. Constant velocity and log replay are scored in the same run
+(``--no-baselines`` leaves them out). Every row: the WOSAC 2024 buckets from the fast engine (held to the official
+one), the rates, and from ``niva.wosac.diagnose`` the stationary-agent drift and the share of looping rollouts.
+Resumable: rollouts and scores already in OUT are reused. Writes ``OUT/levers.json`` and ``OUT/levers.md``.
 """
 
 from __future__ import annotations
@@ -37,16 +37,18 @@ def parse_variant(text: str) -> tuple[str, dict]:
     kwargs: dict = {"checkpoint": ckpt}
     for item in filter(None, opts.split(",")):
         k, _, v = item.partition("=")
-        kwargs[k] = float(v) if k in ("noise_scale", "safety_gap") else (int(v) if k in ("n_map", "n_agent") else v)
+        kwargs[k] = float(v) if k in ("noise_scale", "safety_gap", "rest_speed") else \
+            (int(v) if k in ("n_map", "n_agent") else v)
     if not name or not ckpt:
         raise SystemExit(f"--variant {text!r}: expected NAME=CHECKPOINT[:key=value,...]")
     return name, kwargs
 
 
 def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) -> dict:
-    from niva.jobs.evaluate_cmd import evaluate
-    from niva.sim.runner import rollouts_dir, run_rollouts
+    from niva.jobs.evaluate import evaluate
+    from niva.jobs.rollout_writer import run_rollouts
     from niva.wosac.diagnose import diagnose_run
+    from niva.wosac.rollout_folder import rollouts_dir
 
     target = out / name
     t0 = time.perf_counter()
@@ -62,7 +64,8 @@ def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) ->
            "rollout_wall_s_this_run": roll_s,
            "stationary_drift_m": {t: d["stationary_sim_final_displacement"] for t, d in diag.items()},
            "stationary_agents": {t: d["stationary_agents"] for t, d in diag.items()},
-           "loop_fraction": diag["all"]["sim_loop_fraction"], "min_ade_by_type": {t: d["min_ade"] for t, d in diag.items()}}
+           "loop_fraction": diag["all"]["sim_loop_fraction"],
+           "min_ade_by_type": {t: d["min_ade"] for t, d in diag.items()}}
     print(f"{name:28s} realism {row['realism_meta_metric']:.4f}  minADE {row['min_ade']:.2f}  "
           f"coll {row['simulated_collision_rate']:.3f}  offroad {row['simulated_offroad_rate']:.3f}  "
           f"drift {row['stationary_drift_m']['all']}  loops {row['loop_fraction']:.3f}", flush=True)
@@ -92,7 +95,8 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    jobs = [] if args.no_baselines else [("log-replay", "log-replay", {}), ("constant-velocity", "constant-velocity", {})]
+    jobs = [] if args.no_baselines else \
+        [("log-replay", "log-replay", {}), ("constant-velocity", "constant-velocity", {})]
     for name, kw in map(parse_variant, args.variant):
         policy = kw.pop("policy", "niva")  # e.g. policy=niva-oracle-latents (a diagnostic oracle)
         jobs.append((name, policy, kw))

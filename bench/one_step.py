@@ -33,7 +33,7 @@ def analyse(checkpoint: str, cache: str, max_scenarios: int) -> dict:
     from niva.data.cache import ScenarioCache
     from niva.data.features import collate, scene_features
     from niva.model.actions import world_to_actions
-    from niva.model.train import load_checkpoint
+    from niva.model.checkpoint import load_checkpoint
 
     model, cfg = load_checkpoint(checkpoint)
     data = ScenarioCache(cache)
@@ -91,7 +91,8 @@ def main() -> int:
     doc = analyse(args.checkpoint, args.cache, args.max_scenarios)
     print(f"{'type/speed':22s} {'n':>6s}  " + "  ".join(f"{c + ' bias/rmse/std/z':>28s}" for c in COMPONENTS))
     for key, o in doc["by_type_speed"].items():
-        cells = [f"{o[c]['bias']:+.4f}/{o[c]['rmse']:.4f}/{o[c]['pred_std']:.4f}/{o[c]['z_std']:.2f}" for c in COMPONENTS]
+        cells = [f"{o[c]['bias']:+.4f}/{o[c]['rmse']:.4f}/{o[c]['pred_std']:.4f}/{o[c]['z_std']:.2f}"
+                 for c in COMPONENTS]
         print(f"{key:22s} {o['n']:6d}  " + "  ".join(f"{x:>28s}" for x in cells))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

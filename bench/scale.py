@@ -59,11 +59,13 @@ def _args() -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=2, help="processes of the local executor (default 2)")
     p.add_argument("--per-shard", type=int, default=4,
                    help="scenarios per data shard (the rollout task unit; default 4, so the workers share them)")
-    p.add_argument("--noop-tasks", type=int, default=None, help="no-op tasks for the overhead (default 1000; quick 200)")
+    p.add_argument("--noop-tasks", type=int, default=None,
+                   help="no-op tasks for the overhead (default 1000; quick 200)")
     p.add_argument("--data", default=None, help="data folder (default data/bench-womd[-quick], generated if missing)")
     p.add_argument("--work", default=None, help="scratch folder (default reports/bench/scale-work)")
     p.add_argument("--out", default=None,
-                   help="default reports/bench/scale.json (quick: reports/bench/scale-quick.json, never the measured file)")
+                   help="default reports/bench/scale.json "
+                        "(quick: reports/bench/scale-quick.json, never the measured file)")
     a = p.parse_args()
     a.scenarios = a.scenarios or (4 if a.quick else 8)
     a.official_scenarios = (1 if a.quick else 2) if a.official_scenarios is None else a.official_scenarios
@@ -122,7 +124,7 @@ def lane_stats(paths: list[str], n: int) -> dict:
 
 def _warm(policy: str) -> None:
     """First-use imports of a long-lived process (PyTorch, the fast engine, the runner, the policy's module)."""
-    import niva.sim.runner  # noqa: F401
+    import niva.jobs.rollout_writer  # noqa: F401
     import niva.wosac.fast  # noqa: F401
     import niva.wosac.official  # noqa: F401 - the guard helpers only (TensorFlow is imported by the first official task)
     import niva.wosac.scoring  # noqa: F401
@@ -154,7 +156,7 @@ def make_executor(kind: str, policy: str):
 
 def run_executor(kind: str, args, data: list[str]) -> dict:
     """Rollouts + fast scoring, then official scoring alone, with one executor; fresh folders."""
-    from niva.sim.runner import run_rollouts
+    from niva.jobs.rollout_writer import run_rollouts
     from niva.wosac.scoring import score_dataset
 
     out = args.work / kind
@@ -192,8 +194,9 @@ def run_executor(kind: str, args, data: list[str]) -> dict:
             res["official_records"] = off.records
     print(f"[{kind}] rollouts {res['rollout_s']:.1f} s + fast {res['fast_score_s']:.1f} s for {args.scenarios} "
           f"scenarios: {res['scn_per_s']:.3f} scn/s"
-          + (f"; official {res['official_s']:.1f} s for {args.official_scenarios}: {res['official_scn_per_s']:.4f} scn/s"
-             if args.official_scenarios else "") + (f"; cluster start {start_s:.1f} s" if start_s else ""))
+          + (f"; official {res['official_s']:.1f} s for {args.official_scenarios}: "
+             f"{res['official_scn_per_s']:.4f} scn/s" if args.official_scenarios else "")
+          + (f"; cluster start {start_s:.1f} s" if start_s else ""))
     return res
 
 
@@ -253,7 +256,7 @@ def identical(args, runs: dict) -> dict:
 
 def projection(runs: dict, ovh: dict) -> dict:
     """The model: per-scenario one-core costs measured on one Dask worker, per-task overhead measured on no-ops."""
-    from niva.sim.runner import DASK_TASK_SCENARIOS
+    from niva.jobs.rollout_writer import DASK_TASK_SCENARIOS
     from niva.wosac.scoring import DASK_OFFICIAL_GROUP, FAST_BATCH
 
     one = runs["dask_1"]
@@ -362,7 +365,8 @@ def main() -> int:
     print(f"\nPROJECTION (a model, not a measurement): {model['formula']}")
     for a in model["assumptions"]:
         print(f"  - {a}")
-    print(f"  inputs: {json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in model['inputs'].items()})}")
+    inputs = {k: round(v, 4) if isinstance(v, float) else v for k, v in model["inputs"].items()}
+    print(f"  inputs: {json.dumps(inputs)}")
     print(f"  {'machines':>8} {'cores':>5} {'rollouts+fast h':>16} {'official h':>11}")
     for row in model["grid"]:
         off = f"{row['official_h']:11.2f}" if "official_h" in row else f"{'-':>11}"

@@ -200,7 +200,7 @@ def latent_checks(blobs: list[bytes], rows: list[dict]) -> dict:
             key = (sc.scenario_id, r["entry_lane_id"])
             ends.setdefault(key, []).append((r["intention"], last))
     same_int, diff_int = [], []
-    for key, items in ends.items():
+    for items in ends.values():
         for i in range(len(items)):
             for j in range(i + 1, len(items)):
                 (ia, la), (ib, lb) = items[i], items[j]
@@ -228,9 +228,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     blobs, rows = _load(args)
     gen_s = time.perf_counter() - t0
-    from tqdm import tqdm
+    from niva.progress import progress_bar
+
     with ProcessPoolExecutor(args.workers) as ex:
-        res = list(tqdm(ex.map(_both, blobs), total=len(blobs), desc="official features (log replay)"))
+        res = list(progress_bar(ex.map(_both, blobs), total=len(blobs), desc="official features (log replay)"))
         timings = list(ex.map(time_official_rollouts, blobs[: args.time_rollouts]))
         controls = list(ex.map(_all_red, [b for b in blobs if _signalised(b)][:4]))
     from niva.data.synth import GENERATOR_VERSION

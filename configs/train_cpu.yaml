@@ -8,6 +8,7 @@ lane_features: true
 sample_noise: fresh
 sample_safety_gap: 2.0
 sample_road_guard: true
+sample_rest_speed: 0.3
 finetune_steps: 300
 finetune_candidates: 8
 finetune_lr: 0.0002

@@ -16,6 +16,19 @@ class NivaError(Exception):
     """Base of every known, user-fixable error: its ``str()`` is the one line the CLI prints."""
 
 
+class JobFailed(Exception):
+    """A job stopped on a verdict of its own (a stage's error, with the stage named; an interrupted run that a rerun
+    resumes): the CLI prints ``niva COMMAND: <message>`` and exits with ``exit_code``, with or without ``--debug``.
+
+    Why apart from :class:`NivaError`: these keep the message and exit code (2, or 3 for a resumable interruption)
+    each command has always given them, where a ``NivaError`` reaching the CLI reads ``error: ...`` and exits 2.
+    """
+
+    def __init__(self, message: str, exit_code: int = USER_ERROR_EXIT):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
 def one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line (a ``KeyError`` without its quotes, inner newlines joined)."""
     text = exc.args[0] if isinstance(exc, KeyError) and len(exc.args) == 1 else str(exc)

@@ -1,9 +1,9 @@
 """The one seam between a job and the processes that do its work: this machine's process pools, or a Dask cluster.
 
-Why one seam: the rollout runner (``niva.sim.runner``), both scoring engines (``niva.wosac.scoring``) and every job
-above them (rollout, evaluate, eval-val, submit-test, the ablation cells) submit work the same way, so running a
-44k-scenario split on a cluster is a flag (``--executor dask --scheduler ADDRESS``), not a second code path per job.
-It sits at the root of the package (below ``niva.sim``) because the runner and the scorer both use it.
+Why one seam: the rollout writer (``niva.jobs.rollout_writer``), both scoring engines (``niva.wosac.scoring``) and
+every job above them (rollout, evaluate, eval-val, submit-test, the ablation cells) submit work the same way, so
+running a 44k-scenario split on a cluster is a flag (``--executor dask --scheduler ADDRESS``), not a second code path
+per job. It sits at the root of the package (the base layer) because the rollout writer and the scorer both use it.
 
 - :class:`LocalExecutor` (``--executor local``, the default): today's spawned process pools on this machine,
   unchanged - each pool is a ``ProcessPoolExecutor`` (spawn context) whose initializer calls
@@ -450,24 +450,3 @@ def make_executor(executor: str | None = "local", scheduler: str | None = None, 
                             "local:N (a LocalCluster of N workers on this machine)")
     return DaskExecutor(scheduler, resources={"rollout": parse_resources(resources),
                                               "score": parse_resources(scoring_resources)})
-
-
-def add_executor_arguments(parser) -> None:
-    """``--executor``, ``--scheduler``, ``--resources``, ``--scoring-resources`` (every job that submits work)."""
-    parser.add_argument("--executor", choices=EXECUTORS, default="local",
-                        help="where the work runs: local (this machine's process pools, --workers; default) or dask "
-                             "(a Dask cluster, --scheduler)")
-    parser.add_argument("--scheduler", default=None,
-                        help="with --executor dask: tcp://HOST:PORT of a running `dask scheduler`, or local:N for a "
-                             "LocalCluster of N worker processes on 127.0.0.1")
-    parser.add_argument("--resources", default=None,
-                        help="with --executor dask: Dask worker resources each rollout task needs, e.g. GPU=1 (runs "
-                             "rollouts only on workers started with `--resources GPU=1`)")
-    parser.add_argument("--scoring-resources", default=None,
-                        help="with --executor dask: resources each scoring task needs, e.g. CPU=1 (keeps scoring on "
-                             "workers started with `--resources CPU=1`); default: any worker")
-
-
-def executor_from_args(args) -> Executor:
-    return make_executor(getattr(args, "executor", "local"), getattr(args, "scheduler", None),
-                         getattr(args, "resources", None), getattr(args, "scoring_resources", None))

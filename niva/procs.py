@@ -5,7 +5,7 @@ When the job is killed with ``kill -9`` (or the OOM killer, or a closed terminal
 stay alive under PID 1, idle and holding their memory (an official-scoring worker holds ~0.9 GB of TensorFlow),
 forever - and so does the multiprocessing resource tracker, which exits only once every client's pipe has closed.
 
-:func:`watch_parent` is the one remedy, started first thing in every pool's initializer (``niva.sim.runner``,
+:func:`watch_parent` is the one remedy, started first thing in every pool's initializer (``niva.jobs.rollout_writer``,
 ``niva.wosac.official``, ``niva.data.cache``, ``niva.jobs.ablation_stages``):
 
 - on Linux, ``prctl(PR_SET_PDEATHSIG, SIGTERM)``: the kernel signals the worker the moment its parent dies, even
@@ -13,7 +13,7 @@ forever - and so does the multiprocessing resource tracker, which exits only onc
 - everywhere, a daemon thread that compares ``os.getppid()`` with the parent's pid every second and calls
   ``os._exit`` when the worker has been re-parented (the backstop where prctl is missing or the signal is caught).
 
-Once the workers are gone the resource tracker sees EOF on its pipe and exits by itself (tests/test_procs.py).
+Once the workers are gone the resource tracker sees EOF on its pipe and exits by itself (tests/base/test_procs.py).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Tiny NIVA configs and batches for the model tests (built from the hand-made protos in ``data_fixtures``)."""
+"""Tiny NIVA configs and batches for the model tests (built from the hand-made protos in ``scenario_builder``)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import torch
+from scenario_builder import full_scenario, minimal_scenario
 
-from data_fixtures import full_scenario, minimal_scenario
 from niva.data.features import collate, scene_features
 from niva.data.scenario import ScenarioArrays, scenario_from_proto
 from niva.model.config import NivaConfig
@@ -22,7 +22,8 @@ def tiny_config(**changes) -> NivaConfig:
 
 def scenes() -> list[ScenarioArrays]:
     """Two small scenarios: the full one (every map type, signals, late/vanishing agents) and a two-lane one."""
-    return [scenario_from_proto(full_scenario()), scenario_from_proto(minimal_scenario("b0000000000000001", num_tracks=3))]
+    return [scenario_from_proto(full_scenario()),
+            scenario_from_proto(minimal_scenario("b0000000000000001", num_tracks=3))]
 
 
 def batch_of(arrays, cfg):

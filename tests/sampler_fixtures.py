@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import pytest
 import torch
+from scenario_builder import two_lane_scenario
 
-from harness_fixtures import make_scenario
 from niva.data.features import collate, scene_features
 from niva.data.scenario import scenario_from_proto
 from niva.model.config import NivaConfig
@@ -28,7 +28,7 @@ def tiny_model(seed: int = 0, **changes) -> Niva:
 
 
 def scenarios(n: int = 2):
-    return [scenario_from_proto(make_scenario(f"sampler{i}", num_agents=3 + i, seed=i)) for i in range(n)]
+    return [scenario_from_proto(two_lane_scenario(f"sampler{i}", num_agents=3 + i, seed=i)) for i in range(n)]
 
 
 def batch_for(model: Niva, arrays):

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Dataset
 
+from niva.atomic import atomic_write_text, remove_stale_temps
 from niva.data.cache_file import (  # noqa: F401  (re-exported: one import site for users)
     CACHE_FORMAT,
     CACHE_SUFFIX,
@@ -36,9 +37,8 @@ from niva.data.cache_file import (  # noqa: F401  (re-exported: one import site 
     source_info,
     unflatten,
 )
-from niva.atomic import atomic_write_text
-from niva.procs import watch_parent
 from niva.data.scenario import ScenarioArrays
+from niva.procs import watch_parent
 
 
 def load_manifest(cache_dir: str | os.PathLike) -> dict[str, Any]:
@@ -136,7 +136,7 @@ def preprocess(
     import multiprocessing
     import time
 
-    from tqdm import tqdm
+    from niva.progress import progress_bar
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -153,10 +153,9 @@ def preprocess(
         else:
             jobs.append((str(s), str(out_dir), float(map_spacing), skip_corrupt))
     started = time.time()
-    for stale in out_dir.glob(f".*{CACHE_SUFFIX}.tmp*"):  # left by a killed run
-        stale.unlink(missing_ok=True)
-    bar = tqdm(total=len(sources), initial=len(entries), unit="shard", desc="preprocess", disable=not progress,
-               dynamic_ncols=True)
+    remove_stale_temps(out_dir, CACHE_SUFFIX)  # left by a killed run
+    bar = progress_bar(total=len(sources), initial=len(entries), unit="shard", desc="preprocess", disable=not progress,
+                       dynamic_ncols=True)
     scenarios = sum(e["num_scenarios"] for e in entries.values())
     pool = None
     try:

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from niva.atomic import AtomicFile
 from niva.data.scenario import ScenarioArrays
 from niva.errors import NivaError
 
@@ -114,14 +115,14 @@ _DTYPES = {name: (np.int64 if hint is int else np.float64) for name, hint in FIE
 
 
 class ShardWriter:
-    """Streams scenarios into one cache file atomically: a temp file renamed into place by :meth:`close`."""
+    """Streams scenarios into one cache file atomically (:class:`niva.atomic.AtomicFile`, fsynced): renamed into
+    place by :meth:`close`."""
 
     def __init__(self, path: str | os.PathLike, header: dict[str, Any]):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}")
         self.header = dict(header)
-        self.file = open(self.tmp, "wb")
+        self.out = AtomicFile(self.path, fsync=True)
+        self.file = self.out.file
         self.file.write(MAGIC)
         self.rows: list[np.ndarray] = []
         self.dtypes: dict[str, str] = {}
@@ -170,17 +171,10 @@ class ShardWriter:
         header_offset = self.file.tell()
         self.file.write(blob)
         self.file.write(_FOOTER.pack(index_offset, header_offset, len(blob), MAGIC))
-        self.file.flush()
-        os.fsync(self.file.fileno())
-        self.file.close()
-        os.replace(self.tmp, self.path)
-        return self.path
+        return self.out.commit()
 
     def abort(self) -> None:
-        if not self.file.closed:
-            self.file.close()
-        if self.tmp.exists():
-            self.tmp.unlink()
+        self.out.abort()
 
     def __enter__(self) -> "ShardWriter":
         return self

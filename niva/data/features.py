@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 import torch
@@ -44,6 +44,24 @@ NUM_MAP_TOKEN_TYPES = 21
 AGENT_FEATURE_DIM = 11
 MAP_COORD_SCALE = 10.0  # m
 SPEED_SCALE = 10.0  # m/s
+
+
+@runtime_checkable
+class FeatureConfig(Protocol):
+    """The config fields the features read. ``niva.model.config.NivaConfig`` satisfies it; the protocol lives here
+    because the data layer must not import the model."""
+
+    @property
+    def max_agents(self) -> int: ...  # tracks kept per scene (sim agents first, then nearest)
+
+    @property
+    def map_spacing(self) -> float: ...  # m between resampled polyline points
+
+    @property
+    def map_points_per_token(self) -> int: ...
+
+    @property
+    def max_map_tokens(self) -> int: ...  # map tokens kept per scene (those nearest the agents)
 
 
 def map_token_type(feature_type: np.ndarray, subtype: np.ndarray) -> np.ndarray:
@@ -137,7 +155,8 @@ def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
     c, s = torch.cos(h), torch.sin(h)
     vel = torch.zeros_like(pose[..., :2])
     ok = valid[..., 1:] & valid[..., :-1]
-    vel[..., 1:, :] = torch.where(ok[..., None], (pose[..., 1:, :2] - pose[..., :-1, :2]) / dt, torch.zeros_like(vel[..., 1:, :]))
+    vel[..., 1:, :] = torch.where(ok[..., None], (pose[..., 1:, :2] - pose[..., :-1, :2]) / dt,
+                                  torch.zeros_like(vel[..., 1:, :]))
     own = vel[..., 0] * c + vel[..., 1] * s  # [B,N,T] longitudinal speed
     xt, yt = x.transpose(1, 2), y.transpose(1, 2)
     ct, st = c.transpose(1, 2)[..., None], s.transpose(1, 2)[..., None]
@@ -320,7 +339,8 @@ def _map_tokens(m, origin: np.ndarray, points_per_token: int):
             fidx.append(f)
     if not centres:
         z2 = np.zeros((0, 2))
-        return z2, np.zeros(0), np.zeros((0, P, 2)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, np.int64)
+        return (z2, np.zeros(0), np.zeros((0, P, 2)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool),
+                np.zeros(0, np.int64))
     centres = np.asarray(centres)
     dirs = np.asarray(dirs)
     local = np.asarray(local)
@@ -340,12 +360,13 @@ def _map_tokens(m, origin: np.ndarray, points_per_token: int):
                 dirs[k] = 0.0
     c, s = np.cos(dirs), np.sin(dirs)
     rel = local - centres[:, None, :]
-    loc = np.stack([c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1], -s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]], -1)
+    loc = np.stack([c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1],
+                    -s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]], -1)
     return centres, dirs, loc, np.asarray(lengths), np.asarray(ttype, np.int64), is_lane, np.asarray(fidx, np.int64)
 
 
-def scene_features(arr: ScenarioArrays, cfg) -> SceneFeatures:
-    """Model inputs of one scenario under config ``cfg`` (a ``NivaConfig``: spacing, token sizes, caps)."""
+def scene_features(arr: ScenarioArrays, cfg: FeatureConfig) -> SceneFeatures:
+    """Model inputs of one scenario under config ``cfg`` (e.g. a ``NivaConfig``: spacing, token sizes, caps)."""
     tr = arr.tracks
     T = tr.num_steps
     t_now = min(arr.current_time_index, T - 1)
@@ -372,7 +393,8 @@ def scene_features(arr: ScenarioArrays, cfg) -> SceneFeatures:
         cur = pose[:, t_now, :2][valid[:, t_now]] if valid[:, t_now].any() else np.zeros((1, 2), np.float32)
         d = np.min(np.hypot(centres[:, None, 0] - cur[None, :, 0], centres[:, None, 1] - cur[None, :, 1]), axis=1)
         keep = np.sort(np.argsort(d, kind="stable")[: cfg.max_map_tokens])
-        centres, dirs, local, lengths, ttype, is_lane, fidx = (a[keep] for a in (centres, dirs, local, lengths, ttype, is_lane, fidx))
+        centres, dirs, local, lengths, ttype, is_lane, fidx = (
+            a[keep] for a in (centres, dirs, local, lengths, ttype, is_lane, fidx))
     map_pose = np.concatenate([centres, dirs[:, None]], axis=1).astype(np.float32).reshape(-1, 3)
     P2 = 2 * cfg.map_points_per_token
     map_feat = np.concatenate(
@@ -460,7 +482,8 @@ class NivaBatch:
 
     def to(self, device) -> "NivaBatch":
         return dataclasses.replace(
-            self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), torch.Tensor)}
+            self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)
+                     if isinstance(getattr(self, f.name), torch.Tensor)}
         )
 
     @property
@@ -472,7 +495,8 @@ class NivaBatch:
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            out[f.name] = v.repeat_interleave(r, dim=0) if isinstance(v, torch.Tensor) else [s for s in v for _ in range(r)]
+            out[f.name] = v.repeat_interleave(r, dim=0) if isinstance(v, torch.Tensor) else \
+                [s for s in v for _ in range(r)]
         return NivaBatch(**out)
 
     def select_agents(self, index: torch.Tensor) -> "NivaBatch":
@@ -502,7 +526,6 @@ def _pad(arrays: Sequence[np.ndarray], shape: tuple[int, ...], fill, dtype) -> t
 
 def collate(scenes: Sequence[SceneFeatures]) -> NivaBatch:
     """Pad a list of scenes to one :class:`NivaBatch` (the DataLoader ``collate_fn``)."""
-    B = len(scenes)
     N = max(1, max(len(s.agent_type) for s in scenes))
     T = max(s.pose.shape[1] for s in scenes)
     M = max(1, max(len(s.map_type) for s in scenes))
@@ -532,7 +555,7 @@ def collate(scenes: Sequence[SceneFeatures]) -> NivaBatch:
 class FeatureDataset(torch.utils.data.Dataset):
     """Wraps any ``Dataset`` / sequence of ``ScenarioArrays`` (e.g. ``ScenarioCache``) into ``SceneFeatures``."""
 
-    def __init__(self, scenarios, cfg, indices: Sequence[int] | None = None):
+    def __init__(self, scenarios, cfg: FeatureConfig, indices: Sequence[int] | None = None):
         self.scenarios = scenarios
         self.cfg = cfg
         self.indices = list(range(len(scenarios))) if indices is None else list(indices)
@@ -545,4 +568,5 @@ class FeatureDataset(torch.utils.data.Dataset):
         try:
             return scene_features(arr, self.cfg)
         except Exception as exc:  # name the scenario in the error
-            raise RuntimeError(f"features of scenario {getattr(arr, 'scenario_id', '?')!r} (index {self.indices[i]}): {exc}") from exc
+            raise RuntimeError(f"features of scenario {getattr(arr, 'scenario_id', '?')!r} "
+                               f"(index {self.indices[i]}): {exc}") from exc

@@ -17,11 +17,13 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
+
 from niva.errors import NivaError
 
-# The official submission config hard-codes the current step (submission_specs.SubmissionConfig.current_time_index);
-# the sim-agent mask must use the same index as `submission_specs.is_valid_sim_agent`, not the proto's field.
-SIM_AGENT_CURRENT_INDEX = 10
+# The current step ("now": the last history step) of every WOMD scenario. The official submission config hard-codes
+# it (submission_specs.SubmissionConfig.current_time_index); the sim-agent mask must use the same index as
+# `submission_specs.is_valid_sim_agent`, not the proto's field. The one definition for every layer.
+CURRENT_TIME_INDEX = 10
 # Steps a WOMD scenario has: 91 (training / validation: 1.1 s history, now, 8 s future) or 11 (test: history only).
 WOMD_NUM_STEPS = (91, 11)
 
@@ -215,7 +217,8 @@ class ScenarioArrays:
     current_time_index: int  # Scenario.current_time_index (10 in WOMD): the last observed step.
     sdc_index: int  # index into tracks of the self-driving car (Scenario.sdc_track_index).
     tracks: Tracks
-    is_sim_agent: np.ndarray  # bool [N]: valid at step 10 (= submission_specs.is_valid_sim_agent); all False if T <= 10.
+    # bool [N]: valid at step 10 (= submission_specs.is_valid_sim_agent); all False if T <= 10.
+    is_sim_agent: np.ndarray
     is_eval_agent: np.ndarray  # bool [N]: tracks_to_predict plus the SDC (= get_evaluation_sim_agent_ids).
     objects_of_interest: np.ndarray  # int64 [K]: Scenario.objects_of_interest (object ids, may be empty).
     map: MapPolylines
@@ -374,8 +377,8 @@ def scenario_from_proto(scenario) -> ScenarioArrays:
     n = tracks.num_tracks
     if n and not 0 <= scenario.sdc_track_index < n:
         raise ScenarioFormatError(sid, "sdc_track_index", f"{scenario.sdc_track_index} not in [0, {n})")
-    if num_steps > SIM_AGENT_CURRENT_INDEX:
-        is_sim = tracks.valid[:, SIM_AGENT_CURRENT_INDEX].copy()
+    if num_steps > CURRENT_TIME_INDEX:
+        is_sim = tracks.valid[:, CURRENT_TIME_INDEX].copy()
     else:
         is_sim = np.zeros(n, bool)
     is_eval = np.zeros(n, bool)
@@ -414,14 +417,14 @@ def validate_scenario(arrays: ScenarioArrays, require_sim_agents: bool = False) 
     if arrays.num_steps not in WOMD_NUM_STEPS:
         raise ScenarioFormatError(sid, "timestamps_seconds", f"{arrays.num_steps} steps, expected 91 "
                                   f"(training / validation) or 11 (testing)")
-    if arrays.current_time_index != SIM_AGENT_CURRENT_INDEX:
+    if arrays.current_time_index != CURRENT_TIME_INDEX:
         raise ScenarioFormatError(sid, "current_time_index", f"{arrays.current_time_index}, expected "
-                                  f"{SIM_AGENT_CURRENT_INDEX}")
+                                  f"{CURRENT_TIME_INDEX}")
     if arrays.tracks.num_tracks == 0:
         raise ScenarioFormatError(sid, "tracks", "no tracks")
     if require_sim_agents and not arrays.is_sim_agent.any():
-        raise ScenarioFormatError(sid, f"tracks[*].states[{SIM_AGENT_CURRENT_INDEX}].valid",
-                                  f"no track is valid at step {SIM_AGENT_CURRENT_INDEX}: no agent to simulate")
+        raise ScenarioFormatError(sid, f"tracks[*].states[{CURRENT_TIME_INDEX}].valid",
+                                  f"no track is valid at step {CURRENT_TIME_INDEX}: no agent to simulate")
 
 
 # --------------------------------------------------------------------------------------------------- resampling

@@ -17,10 +17,11 @@ import struct
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import google_crc32c
 import numpy as np
+
+from niva.atomic import AtomicFile
 from niva.errors import NivaError
 
 _MASK_DELTA = 0xA282EAD8
@@ -416,21 +417,14 @@ def encode_record(payload: bytes) -> bytes:
 
 
 def write_records(path: str | os.PathLike, payloads: list[bytes] | Iterator[bytes], compress: bool = False) -> int:
-    """Write records atomically (temp file + rename); returns the number written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    """Write records atomically (:class:`niva.atomic.AtomicFile`); returns the number written."""
     count = 0
-    try:
-        with open(tmp, "wb") as raw:
-            out: io.BufferedIOBase = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if compress else raw  # type: ignore
-            for payload in payloads:
-                out.write(encode_record(payload))
-                count += 1
-            if compress:
-                out.close()
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with AtomicFile(path) as sink:
+        out: io.BufferedIOBase = (gzip.GzipFile(fileobj=sink.file, mode="wb", mtime=0)  # type: ignore
+                                  if compress else sink.file)
+        for payload in payloads:
+            out.write(encode_record(payload))
+            count += 1
+        if compress:
+            out.close()
     return count

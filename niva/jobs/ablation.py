@@ -22,45 +22,26 @@ import hashlib
 import itertools
 import json
 import logging
+import shutil
+import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Protocol
 
-from niva.jobs.ablation_spec import AblationSpec
 from niva.atomic import atomic_write_text
+from niva.jobs import ablation_models, ablation_report
+from niva.jobs.ablation_memory import probe_metrics
+from niva.jobs.ablation_schedule import Task, call_in_fresh_process, run_tasks
+from niva.jobs.ablation_spec import AblationSpec
+from niva.jobs.ablation_stages import RealStages, niva_config_for
+from niva.jobs.ablation_types import Cell, DataSet, TrainedModel, format_axis_value
 
 log = logging.getLogger(__name__)
 
 CELL_SCHEMA = 1
-
-
-@dataclass(frozen=True)
-class Cell:
-    """One grid point x one seed. ``params`` maps the spec's axes (``train.n_blocks``, ``eval.n_map``) to values."""
-
-    params: tuple[tuple[str, Any], ...]
-    seed: int
-
-    @property
-    def key(self) -> str:
-        """File-name-safe, human-readable and stable: ``n_map=64__n_agent=2__seed=0``."""
-        parts = [f"{axis.split('.', 1)[1]}={_fmt(value)}" for axis, value in self.params]
-        return "__".join(parts + [f"seed={self.seed}"])
-
-    def values(self, stage: str) -> dict[str, Any]:
-        """The axis values of one stage, without the prefix: ``{"n_map": 64}``."""
-        prefix = f"{stage}."
-        return {a[len(prefix):]: v for a, v in self.params if a.startswith(prefix)}
-
-    def as_dict(self) -> dict[str, Any]:
-        return {axis: value for axis, value in self.params}
-
-
-def _fmt(value: Any) -> str:
-    return format(value, "g") if isinstance(value, float) else str(value)
 
 
 def plan_cells(spec: AblationSpec) -> list[Cell]:
@@ -79,15 +60,15 @@ def _digest(payload: Any) -> str:
 
 def model_fingerprint(spec: AblationSpec, cell: Cell) -> dict[str, Any]:
     """Everything that decides a trained model, resolved: the full ``NivaConfig`` (profile + overrides + axes +
-    budget + seed), the data ratio, the training data and the launcher. Resolving it (rather than hashing the
-    spec's text) lets jobs share a model whose training inputs are identical, and retrains when a default changes."""
-    from niva.jobs.ablation_stages import niva_config_for
-
+    budget + seed), the data ratio, the training data and the launcher, and (only when set, so that older cache
+    entries keep their keys) validation during training and the plateau rule. Resolving it (rather than hashing
+    the spec's text) lets jobs share a model whose training inputs are identical, and retrains when a default
+    changes."""
     data = dataclasses.asdict(spec.data)
     for not_training in ("val_split", "max_val_scenarios", "workers", "cache_dir"):
         data.pop(not_training)
     config = niva_config_for(spec, cell)
-    return {
+    fingerprint: dict[str, Any] = {
         "config": json.loads(json.dumps(dataclasses.asdict(config), default=list)),
         "data_ratio": float(cell.values("train").get("data_ratio", 1.0)),
         "data": data,
@@ -95,13 +76,19 @@ def model_fingerprint(spec: AblationSpec, cell: Cell) -> dict[str, Any]:
         "launcher": spec.train.launcher,
         "isolate": spec.train.isolate,  # changes how peak memory is measured
     }
+    if spec.train.validate:
+        fingerprint["validate"] = True
+    rule = spec.train.plateau_rule()
+    if rule is not None:
+        fingerprint["early_stop"] = dataclasses.asdict(rule)
+    return fingerprint
 
 
 def model_key(spec: AblationSpec, cell: Cell) -> str:
     """``blocks=1_ratio=1_seed=0_<hash>``: readable in ``ls``, unique per resolved training input."""
     fp = model_fingerprint(spec, cell)
     cfg = fp["config"]
-    readable = f"blocks={cfg.get('n_blocks')}_ratio={_fmt(fp['data_ratio'])}_seed={cfg.get('seed')}"
+    readable = f"blocks={cfg.get('n_blocks')}_ratio={format_axis_value(fp['data_ratio'])}_seed={cfg.get('seed')}"
     return f"{readable}_{_digest(fp)[:12]}"
 
 
@@ -116,39 +103,38 @@ def cell_fingerprint(spec: AblationSpec, cell: Cell) -> str:
     })
 
 
+def evaluation_fingerprint(spec: AblationSpec, cell: Cell, model: TrainedModel) -> str:
+    """What decides a cell's evaluation, whichever job asks: the model (and the shipped file's hash, where it is
+    the shipped one), the evaluation data and settings, and the neighbourhood the policy runs with (an eval axis,
+    else the model's own ``n_map`` / ``n_agent``). Cells of different jobs with the same fingerprint - the
+    1-block cell, the 100 % cell and the neighbourhood cell at the model's own N_map x N_agent - share one
+    evaluation (``<out>/../_evals/``)."""
+    config = niva_config_for(spec, cell)
+    return _digest({
+        "schema": CELL_SCHEMA,
+        "model": model_fingerprint(spec, cell),
+        "model_file": model.info.get("file_sha256"),
+        "eval_data": {"val_split": spec.data.val_split, "max_val_scenarios": spec.data.max_val_scenarios},
+        "eval": dataclasses.asdict(spec.eval),
+        "neighbours": {"n_map": config.n_map, "n_agent": config.n_agent, **cell.values("eval")},
+    })
+
+
 # ----------------------------------------------------------------------------------------------- the stages
-@dataclass(frozen=True)
-class DataSet:
-    """The scenario files of a job. ``manifest`` goes verbatim into provenance.json."""
-
-    train_paths: tuple[str, ...]
-    val_paths: tuple[str, ...]
-    manifest: dict[str, Any] = field(default_factory=dict)
-    train_cache: str | None = None  # the preprocessed training cache the trainer reads
-
-
-@dataclass(frozen=True)
-class TrainedModel:
-    """A trained checkpoint and what training it cost, as measured by the training stage."""
-
-    checkpoint: str
-    num_parameters: int
-    peak_train_memory_mb: float | None
-    memory_measure: str  # how peak memory was measured (e.g. "torch.cuda.max_memory_allocated")
-    train_wall_s: float
-    info: dict[str, Any] = field(default_factory=dict)  # steps, throughput, number of training scenarios, ...
-    status: str = "ok"  # "ok" | "out_of_memory"
-
-
 class Stages(Protocol):
-    """What a job needs from the rest of the project (``niva.jobs.ablation_stages.RealStages`` implements it)."""
+    """What a job needs from the rest of the project (``niva.jobs.ablation_stages.RealStages`` implements it;
+    ``probe_memory`` only for a spec with ``train.memory_probe_steps``)."""
 
     def prepare_data(self, spec: AblationSpec) -> DataSet: ...
 
     def train(self, spec: AblationSpec, cell: Cell, data: DataSet, out_dir: Path) -> TrainedModel: ...
 
     def evaluate(self, spec: AblationSpec, cell: Cell, data: DataSet, model: TrainedModel,
-                 work_dir: Path, *, force: bool = False) -> dict[str, Any]: ...
+                 work_dir: Path, *, fingerprint: str, force: bool = False) -> dict[str, Any]:
+        """The cell's metrics (and ``per_scenario``: scenario id -> metric -> value). ``fingerprint``
+        (:func:`cell_fingerprint`) tells partial work of this very cell (a killed job's) from a stale one in
+        ``work_dir``."""
+        ...
 
 
 # ----------------------------------------------------------------------------------------------- the runner
@@ -176,67 +162,111 @@ def read_cell(path: Path) -> dict[str, Any] | None:
     return record if isinstance(record, dict) and record.get("schema") == CELL_SCHEMA else None
 
 
-def _load_or_train(spec: AblationSpec, cell: Cell, data: DataSet, stages: Stages, models_dir: Path,
-                   force: bool, trained_now: set[str]) -> tuple[str, TrainedModel, bool]:
-    key = model_key(spec, cell)
-    model_dir = models_dir / key
-    record_path = model_dir / "model.json"
-    if record_path.is_file() and (not force or key in trained_now):
-        stored = json.loads(record_path.read_text())
-        checkpoint_ok = stored.get("status") != "ok" or Path(stored["checkpoint"]).exists()
-        if stored.get("fingerprint") == _digest(model_fingerprint(spec, cell)) and checkpoint_ok:
-            fields = {f.name for f in dataclasses.fields(TrainedModel)}
-            return key, TrainedModel(**{k: v for k, v in stored.items() if k in fields}), True
-    model_dir.mkdir(parents=True, exist_ok=True)
-    model = stages.train(spec, cell, data, model_dir)
-    record = dataclasses.asdict(model)
-    record.update(fingerprint=_digest(model_fingerprint(spec, cell)), finished_at=_now(),
-                  inputs=model_fingerprint(spec, cell))
-    atomic_write_text(record_path, json.dumps(record, indent=2, default=str))
-    trained_now.add(key)
-    return key, model, False
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return value if isinstance(value, dict) else None
 
 
-def run_job(spec: AblationSpec, out_dir: str | Path, *, stages: Stages | None = None, force: bool = False,
-            progress: bool = True, write_reports: bool = True,
-            on_cell: Callable[[dict[str, Any]], None] | None = None) -> JobResult:
-    """Compute every missing cell of ``spec`` (all of them with ``force``), then write the job's reports."""
-    from tqdm import tqdm
+def _shipped_unchanged(model: dict[str, Any]) -> bool:
+    """False for the record of a model that was the shipped checkpoint when the file has changed since (a new
+    shipped model): its cells and evaluations are then recomputed."""
+    recorded = (model.get("info") or {}).get("file_sha256")
+    return recorded is None or recorded == ablation_models.shipped_sha256()
 
-    if stages is None:
-        from niva.jobs.ablation_stages import RealStages
 
-        stages = RealStages()
-    out_dir = Path(out_dir)
-    cells_dir = out_dir / "cells"
-    models_dir = out_dir.parent / "_models"
-    cells_dir.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
+@dataclass
+class _Runner:
+    """One job's run: where things go and what has been trained in it (shared by its cells and threads)."""
 
-    plan = plan_cells(spec)
-    records: dict[str, dict[str, Any]] = {}
-    todo: list[Cell] = []
-    for cell in plan:
-        existing = None if force else read_cell(cells_dir / f"{cell.key}.json")
-        if existing is not None and existing.get("fingerprint") == cell_fingerprint(spec, cell):
-            records[cell.key] = existing
-        else:
-            if existing is not None:
-                log.warning("cell %s: the spec changed since it was computed; recomputing", cell.key)
-            todo.append(cell)
-    reused = [c.key for c in plan if c.key in records]
-    if reused:
-        log.info("%s: %d of %d cells already finished (use --force to recompute)", spec.name, len(reused), len(plan))
+    spec: AblationSpec
+    out_dir: Path
+    stages: Stages
+    data: DataSet
+    force: bool
+    isolate_evaluation: bool = False  # each evaluation in a fresh process (cells side by side: their own CPU time)
+    trained_now: set[str] = dataclasses.field(default_factory=set)
 
-    data = stages.prepare_data(spec)  # cheap when the data exists; its manifest goes into provenance
-    trained_now: set[str] = set()
-    computed: list[str] = []
-    bar = tqdm(todo, desc=f"ablation {spec.name}", unit="cell", disable=not progress or not todo)
-    for cell in bar:
-        bar.set_postfix_str(cell.key)
+    @property
+    def models_dir(self) -> Path:
+        return self.out_dir.parent / "_models"
+
+    @property
+    def evals_dir(self) -> Path:
+        return self.out_dir.parent / "_evals"
+
+    def cached_model(self, cell: Cell) -> TrainedModel | None:
+        """The cached record of the cell's model, when it fits (same fingerprint, checkpoint still there)."""
+        key = model_key(self.spec, cell)
+        if self.force and key not in self.trained_now:
+            return None
+        stored = _read_json(self.models_dir / key / "model.json")
+        if stored is None or stored.get("fingerprint") != _digest(model_fingerprint(self.spec, cell)):
+            return None
+        checkpoint_gone = stored.get("status") == "ok" and not Path(stored.get("checkpoint") or "").is_file()
+        if checkpoint_gone or not _shipped_unchanged(stored):
+            return None
+        fields = {f.name for f in dataclasses.fields(TrainedModel)}
+        return TrainedModel(**{k: v for k, v in stored.items() if k in fields})
+
+    def model(self, cell: Cell) -> tuple[str, TrainedModel, bool, float]:
+        """(model key, model, loaded from the cache?, seconds): cached, else the shipped checkpoint where the cell
+        equals it (``train.reuse_shipped``), else trained; then completed with its training record and, when the
+        spec asks, its memory probe."""
         t0 = time.perf_counter()
-        key, model, model_reused = _load_or_train(spec, cell, data, stages, models_dir, force, trained_now)
-        t_train = time.perf_counter() - t0
+        spec, key = self.spec, model_key(self.spec, cell)
+        model_dir = self.models_dir / key
+        model = self.cached_model(cell)
+        reused = model is not None
+        if model is None:
+            if self.force:
+                shutil.rmtree(model_dir, ignore_errors=True)  # the trainer resumes from last.pt otherwise
+            model_dir.mkdir(parents=True, exist_ok=True)
+            model = ablation_models.shipped_model(spec, cell) if spec.train.reuse_shipped else None
+            if model is None:
+                model = self.stages.train(spec, cell, self.data, model_dir)
+            model = ablation_models.with_training_record(spec, cell, model)
+        before = model
+        probe = model.info.get("memory_probe") or {}
+        wanted = spec.train.memory_probe_steps
+        if wanted and model.status == "ok" and probe.get("steps") != wanted:
+            probe = self.stages.probe_memory(spec, cell, self.data, model_dir / "memory_probe")
+            model = dataclasses.replace(model, info={**model.info, "memory_probe": probe})
+        if not reused or model is not before:
+            record = dataclasses.asdict(model)
+            record.update(fingerprint=_digest(model_fingerprint(spec, cell)), finished_at=_now(),
+                          inputs=model_fingerprint(spec, cell))
+            atomic_write_text(model_dir / "model.json", json.dumps(record, indent=2, default=str))
+        if not reused:
+            self.trained_now.add(key)
+        return key, model, reused, time.perf_counter() - t0
+
+    def evaluate(self, cell: Cell, model: TrainedModel, fingerprint: str) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(metrics incl. ``per_scenario``, where they came from): the shared evaluation when another cell with
+        the same :func:`evaluation_fingerprint` has one (not under ``--force``), else evaluated here."""
+        spec = self.spec
+        eval_fp = evaluation_fingerprint(spec, cell, model)
+        path = self.evals_dir / f"{eval_fp[:24]}.json"
+        stored = None if self.force else _read_json(path)
+        if stored is not None and stored.get("fingerprint") == eval_fp:
+            return dict(stored["metrics"]), {"fingerprint": eval_fp, "shared_from": stored.get("cell")}
+        args = (spec, cell, self.data, model, self.out_dir / "work" / cell.key)
+        kwargs = {"fingerprint": fingerprint, "force": self.force}
+        if self.isolate_evaluation:
+            metrics = call_in_fresh_process(self.stages.evaluate, *args, **kwargs)
+        else:
+            metrics = self.stages.evaluate(*args, **kwargs)
+        atomic_write_text(path, json.dumps({"fingerprint": eval_fp, "cell": f"{spec.name}/{cell.key}",
+                                            "finished_at": _now(), "metrics": metrics}, default=str))
+        return metrics, {"fingerprint": eval_fp, "shared_from": None}
+
+    def cell(self, cell: Cell, key: str, model: TrainedModel, model_reused: bool, t_model: float) -> dict[str, Any]:
+        """Evaluate one cell (unless its model could not be trained) and write its record atomically."""
+        t0 = time.perf_counter()
+        spec = self.spec
+        fingerprint = cell_fingerprint(spec, cell)
         record: dict[str, Any] = {
             "schema": CELL_SCHEMA,
             "job": spec.name,
@@ -244,7 +274,7 @@ def run_job(spec: AblationSpec, out_dir: str | Path, *, stages: Stages | None = 
             "cell_key": cell.key,
             "params": cell.as_dict(),
             "seed": cell.seed,
-            "fingerprint": cell_fingerprint(spec, cell),
+            "fingerprint": fingerprint,
             "model_key": key,
             "model_reused": model_reused,
             "train": dataclasses.asdict(model),
@@ -254,30 +284,127 @@ def run_job(spec: AblationSpec, out_dir: str | Path, *, stages: Stages | None = 
             "peak_train_memory_mb": model.peak_train_memory_mb,
             "train_wall_s": model.train_wall_s,
         }
+        if spec.train.memory_probe_steps:
+            metrics.update(probe_metrics(model.info.get("memory_probe")))
         if model.status == "ok":
             t1 = time.perf_counter()
-            metrics.update(stages.evaluate(spec, cell, data, model, out_dir / "work" / cell.key, force=force))
+            evaluated, record["evaluation"] = self.evaluate(cell, model, fingerprint)
+            record["per_scenario"] = evaluated.pop("per_scenario", None)
+            metrics.update(evaluated)
             record["eval_wall_s"] = time.perf_counter() - t1
             record["status"] = "ok"
         else:
             record["eval_wall_s"] = 0.0
             record["status"] = model.status  # e.g. out_of_memory: a measured row, not a crash
         record["metrics"] = metrics
-        record["wall_s"] = {"train_or_load": t_train, "eval": record["eval_wall_s"],
-                            "total": time.perf_counter() - t0}
+        record["wall_s"] = {"train_or_load": t_model, "eval": record["eval_wall_s"],
+                            "total": t_model + time.perf_counter() - t0}
         record["finished_at"] = _now()
-        atomic_write_text(cells_dir / f"{cell.key}.json", json.dumps(record, indent=2, default=str))
-        records[cell.key] = record
-        computed.append(cell.key)
+        atomic_write_text(self.out_dir / "cells" / f"{cell.key}.json", json.dumps(record, indent=2, default=str))
+        return record
+
+
+def _training_cost(spec: AblationSpec, cell: Cell) -> float:
+    """A rough order for the slots (longest training first): optimiser steps, a fine-tuning step weighted as its 8
+    candidate rollouts, a block as a quarter of the 1-block model's step."""
+    cfg = niva_config_for(spec, cell)
+    ratio = float(cell.values("train").get("data_ratio", 1.0))
+    steps = cfg.max_steps if cfg.max_steps > 0 else cfg.epochs * 1000 * ratio
+    return (steps + 8 * cfg.finetune_steps) * (1 + 0.25 * (cfg.n_blocks - 1))
+
+
+def _run_side_by_side(runner: _Runner, todo: list[Cell], slots: int, on_record: Callable[[dict[str, Any]], None]
+                      ) -> None:
+    """The cells on ``slots`` slots (``niva.jobs.ablation_schedule``): one task per distinct model (the longest
+    training first; cached and shipped models first of all, they take no time), one per cell evaluation after
+    its model."""
+    spec = runner.spec
+    first: dict[str, Cell] = {}
+    for cell in todo:
+        first.setdefault(model_key(spec, cell), cell)
+    tasks: list[Task] = []
+    for key, cell in first.items():
+        instant = runner.cached_model(cell) is not None or (
+            spec.train.reuse_shipped and ablation_models.shipped_mismatch(spec, cell) is None)
+        tasks.append(Task(f"model:{key}", lambda _, c=cell: runner.model(c),
+                          priority=float("inf") if instant else 1.0 + _training_cost(spec, cell)))
+    charged: set[str] = set()
+    lock = threading.Lock()
+
+    def evaluate(trained: tuple[str, TrainedModel, bool, float], cell: Cell) -> dict[str, Any]:
+        key, model, reused, seconds = trained
+        with lock:  # the model's time goes to the first of its cells
+            t_model = 0.0 if key in charged else seconds
+            charged.add(key)
+        return runner.cell(cell, key, model, reused, t_model)
+
+    tasks += [Task(f"cell:{cell.key}", lambda trained, c=cell: evaluate(trained, c),
+                   needs=f"model:{model_key(spec, cell)}") for cell in todo]
+    run_tasks(tasks, slots, lambda task, result: on_record(result) if task.key.startswith("cell:") else None)
+
+
+def run_job(spec: AblationSpec, out_dir: str | Path, *, stages: Stages | None = None, force: bool = False,
+            progress: bool = True, write_reports: bool = True,
+            on_cell: Callable[[dict[str, Any]], None] | None = None) -> JobResult:
+    """Compute every missing cell of ``spec`` (all of them with ``force``), then write the job's reports. With
+    ``schedule.slots`` > 1 trainings and evaluations run side by side (a local executor only: a cluster
+    parallelises the rollouts itself)."""
+    from niva.progress import progress_bar
+
+    if stages is None:
+        stages = RealStages()
+    out_dir = Path(out_dir)
+    cells_dir = out_dir / "cells"
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+
+    plan = plan_cells(spec)
+    records: dict[str, dict[str, Any]] = {}
+    todo: list[Cell] = []
+    for cell in plan:
+        existing = None if force else read_cell(cells_dir / f"{cell.key}.json")
+        if existing is not None and existing.get("fingerprint") == cell_fingerprint(spec, cell) \
+                and _shipped_unchanged(existing.get("train") or {}):
+            records[cell.key] = existing
+        else:
+            if existing is not None:
+                log.warning("cell %s: the spec or its checkpoint changed since it was computed; recomputing",
+                            cell.key)
+            todo.append(cell)
+    reused = [c.key for c in plan if c.key in records]
+    if reused:
+        log.info("%s: %d of %d cells already finished (use --force to recompute)", spec.name, len(reused), len(plan))
+
+    data = stages.prepare_data(spec)  # cheap when the data exists; its manifest goes into provenance
+    data = ablation_models.with_validation_cache(spec, data)
+    distributed = bool(getattr(getattr(stages, "executor", None), "distributed", False))
+    slots = 1 if distributed else spec.schedule.slots
+    runner = _Runner(spec, out_dir, stages, data, force, isolate_evaluation=slots > 1)
+    computed: list[str] = []
+    bar = progress_bar(total=len(todo), desc=f"ablation {spec.name}", unit="cell", disable=not progress or not todo)
+
+    def finished(record: dict[str, Any]) -> None:
+        records[record["cell_key"]] = record
+        computed.append(record["cell_key"])
+        bar.update(1)
         if on_cell is not None:
             on_cell(record)
+
+    try:
+        if slots > 1 and len(todo) > 1:
+            _run_side_by_side(runner, todo, slots, finished)
+        else:
+            for cell in todo:
+                bar.set_postfix_str(cell.key)
+                key, model, model_reused, t_model = runner.model(cell)
+                finished(runner.cell(cell, key, model, model_reused, t_model))
+    finally:
+        bar.close()
 
     result = JobResult(spec=spec, out_dir=out_dir, cells=[records[c.key] for c in plan], computed=computed,
                        reused=reused, data=data, wall_s=time.perf_counter() - start)
     if write_reports:
-        from niva.jobs.ablation_report import write_reports as _write
-
-        _write(result)
+        ablation_report.write_reports(result)
     return result
 
 
@@ -286,5 +413,6 @@ def finished_cells(spec: AblationSpec, out_dir: str | Path) -> Iterator[tuple[Ce
     cells_dir = Path(out_dir) / "cells"
     for cell in plan_cells(spec):
         record = read_cell(cells_dir / f"{cell.key}.json")
-        ok = record is not None and record.get("fingerprint") == cell_fingerprint(spec, cell)
+        ok = record is not None and record.get("fingerprint") == cell_fingerprint(spec, cell) \
+            and _shipped_unchanged(record.get("train") or {})
         yield cell, record if ok else None

@@ -1,10 +1,14 @@
-"""An ablation job's outputs: ``results.csv``, ``table.md``, ``table.tex``, ``<job>.png``, ``provenance.json``.
+"""An ablation job's outputs: ``results.csv``, ``scenarios.csv``, ``curves.csv``, ``table.md`` / ``.tex`` / ``.csv``,
+``<job>.png`` (and ``<job>_curves.png``), ``provenance.json``.
 
 Tables are laid out like the paper's (one row per ablated setting) with our measured figures in one group of
 columns and the paper's published WOMD figures (``niva.wosac.published``) in a separate, labelled group: the two
-are never mixed in one cell, because ours come from other data and budgets. With several seeds a cell shows
-``mean ± std (n=...)`` (sample standard deviation over seeds). Everything renders from ``results.csv`` alone, so a
-table can be rebuilt (or checked) without rerunning anything.
+are never mixed in one cell, because ours come from other data and budgets. Each of our cells is ``mean [95 %
+interval]``, and each compared metric gets two more columns: the paired difference to the reference row with its
+interval, and the verdict ("better" / "worse" / "no detectable difference at this budget"); the numbers come from
+``niva.jobs.ablation_summary`` (statistics: ``niva.jobs.ablation_stats``), the plots from ``niva.jobs.ablation_plot``.
+Everything renders from ``results.csv`` + ``scenarios.csv`` (+ ``curves.csv``) alone, so a table can be rebuilt (or
+checked) without rerunning anything.
 """
 
 from __future__ import annotations
@@ -12,42 +16,35 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 import platform
-import statistics
-import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from niva.atomic import atomic_write_text
+from niva.git_state import git_state
+from niva.jobs import ablation_plot, ablation_stats
+from niva.jobs.ablation_format import (
+    AXIS_LABELS,
+    AXIS_LABELS_TEX,
+    METRIC_LABELS,
+    OURS_LABEL,
+    REFERENCE_TEXT,
+    TEX_DELTA,
+    format_axis,
+    format_interval,
+    format_value,
+    published_lookup,
+    published_metrics,
+    reference_label,
+)
+from niva.jobs.ablation_models import curve_rows
 from niva.jobs.ablation_spec import KNOWN_METRICS, AblationSpec
+from niva.jobs.ablation_summary import GridPoint, axis_names, norm, summarise_grid
+from niva.tex import tex_escape
 from niva.wosac import published as published_module
-from niva.atomic import atomic_write_text, atomic_write_with
-
-# Display names, as the paper's tables print them.
-METRIC_LABELS: dict[str, str] = {
-    "realism_meta_metric": "realism",
-    "kinematic_metrics": "kinematic",
-    "interactive_metrics": "interactive",
-    "map_based_metrics": "map-based",
-    "min_ade": "minADE",
-    "simulated_collision_rate": "collision rate",
-    "simulated_offroad_rate": "offroad rate",
-    "simulated_traffic_light_violation_rate": "red-light rate",
-    "ms_per_scenario": "ms / scenario",
-    "cpu_ms_per_scenario": "CPU ms / scenario",
-    "num_parameters": "params",
-    "peak_train_memory_mb": "peak train memory / batch (MB)",
-    "train_wall_s": "train time (s)",
-}
-AXIS_LABELS: dict[str, str] = {"n_map": "N_map", "n_agent": "N_agent", "data_ratio": "data ratio",
-                               "n_blocks": "blocks"}
-AXIS_LABELS_TEX: dict[str, str] = {"n_map": "$N_\\mathrm{map}$", "n_agent": "$N_\\mathrm{agent}$",
-                                   "data_ratio": "data ratio", "n_blocks": "blocks"}
-DECIMALS: dict[str, int] = {"min_ade": 4, "ms_per_scenario": 1, "cpu_ms_per_scenario": 1, "peak_train_memory_mb": 1, "train_wall_s": 1}
-OURS_LABEL = "ours"
 
 # results.csv: fixed leading columns, then one column per axis, then every metric.
 LEAD_COLUMNS = ("job", "profile", "cell_key", "seed", "status", "model_key")
@@ -104,87 +101,31 @@ def _parse(value: str) -> Any:
 
 
 def read_results_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Any of the job's CSV files (results, scenarios, curves, table) as rows of numbers and strings."""
     with open(path, newline="") as fh:
         return [{k: _parse(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
-# ------------------------------------------------------------------------------------------------ aggregation
-def _finite(values: Sequence[Any]) -> list[float]:
-    return [float(v) for v in values if isinstance(v, (int, float)) and math.isfinite(float(v))]
+SCENARIO_LEAD = ("job", "cell_key", "seed", "scenario_id")
 
 
-def summarise(values: Sequence[Any]) -> tuple[float, float | None, int] | None:
-    """(mean, sample std or None for one value, n) over the finite values; None when there are none."""
-    xs = _finite(values)
-    if not xs:
-        return None
-    return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else None), len(xs)
+def scenario_rows(cells: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per cell and validation scenario: the per-scenario metrics the intervals resample."""
+    rows = []
+    for rec in cells:
+        for sid, values in sorted((rec.get("per_scenario") or {}).items()):
+            rows.append({"job": rec["job"], "cell_key": rec["cell_key"], "seed": rec["seed"], "scenario_id": sid,
+                         **values})
+    return rows
 
 
-def group_rows(rows: Sequence[dict[str, Any]], axes: Sequence[str]) -> list[tuple[tuple[Any, ...], list[dict]]]:
-    """Rows grouped by grid point (the axes' short names), in first-seen order."""
-    groups: dict[tuple[Any, ...], list[dict]] = {}
-    for row in rows:
-        groups.setdefault(tuple(row[a] for a in axes), []).append(row)
-    return list(groups.items())
+def scenario_columns(rows: Sequence[dict[str, Any]]) -> list[str]:
+    metrics = sorted({k for r in rows for k in r} - set(SCENARIO_LEAD), key=lambda m: (m not in KNOWN_METRICS,
+                     KNOWN_METRICS.index(m) if m in KNOWN_METRICS else 0, m))
+    return [*SCENARIO_LEAD, *metrics]
 
 
-def format_value(metric: str, value: float) -> str:
-    if metric == "num_parameters":
-        return f"{value:,.0f}"
-    return f"{value:.{DECIMALS.get(metric, 4)}f}"
-
-
-def format_summary(metric: str, summary: tuple[float, float | None, int] | None, *, pm: str = "±") -> str:
-    if summary is None:
-        return "-"
-    mean, std, n = summary
-    if std is None:
-        return format_value(metric, mean)
-    return f"{format_value(metric, mean)} {pm} {format_value(metric, std)} (n={n})"
-
-
-def format_axis(axis: str, value: Any) -> str:
-    if axis == "data_ratio":
-        return f"{float(value) * 100:g} %"
-    return str(value)
-
-
-def _status_text(rows: list[dict]) -> str | None:
-    """When no seed of a grid point produced metrics, what happened (e.g. out of memory), else None."""
-    statuses = {r["status"] for r in rows}
-    if statuses == {"ok"} or "ok" in statuses:
-        return None
-    return ", ".join(sorted(s.replace("_", " ") for s in statuses))
-
-
-def published_lookup(spec: AblationSpec) -> dict[tuple[Any, ...], dict[str, Any]]:
-    """Published rows keyed like our grid points (axis short names, via ``report.published_keys``)."""
-    if not spec.report.published:
-        return {}
-    out = {}
-    for row in published_module.ablation_rows(spec.report.published):
-        key = []
-        for axis in spec.grid:
-            name = spec.report.published_keys.get(axis, axis.split(".", 1)[1])
-            if name not in row:
-                break
-            key.append(_norm(row[name]))
-        else:
-            out[tuple(key)] = row
-    return out
-
-
-def _norm(value: Any) -> Any:
-    return round(float(value), 9) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
-
-
-def published_metrics(spec: AblationSpec) -> list[str]:
-    """Our table metrics that the paper's table reports (its columns in our table)."""
-    rows = published_lookup(spec).values()
-    return [m for m in spec.report.metrics if any(m in r for r in rows)]
-
-
+# ------------------------------------------------------------------------------------------------ tables
 def _published_cell(row: dict[str, Any] | None, metric: str) -> str:
     if row is None:
         return "-"
@@ -194,39 +135,54 @@ def _published_cell(row: dict[str, Any] | None, metric: str) -> str:
     return str(row.get("status", "-"))
 
 
-def table_model(spec: AblationSpec, rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def table_points(spec: AblationSpec, rows: Sequence[dict[str, Any]],
+                 scenarios: Sequence[dict[str, Any]] = ()) -> list[GridPoint]:
+    """The grid points with their statistics, in the paper's row order (e.g. N_agent outer, N_map inner) when it
+    has a published table; settings it lacks come last, in grid order."""
+    points = summarise_grid(spec, rows, scenarios)
+    pub = published_lookup(spec)
+    if pub:
+        order = {k: i for i, k in enumerate(pub)}
+        points.sort(key=lambda p: order.get(tuple(norm(v) for v in p.key), len(order)))
+    return points
+
+
+def _ours_cell(point: GridPoint, metric: str) -> str:
+    text = format_interval(metric, point.cells.get(metric))
+    if metric == "num_parameters" or not point.status:
+        return text
+    return f"{text} ({point.status})" if text != "-" else point.status  # e.g. memory measured up to the failure
+
+
+def _comparison_cells(point: GridPoint, metric: str) -> list[str]:
+    """[difference to the reference with its interval, verdict] of one compared metric."""
+    if point.is_reference:
+        return [REFERENCE_TEXT, REFERENCE_TEXT]
+    if point.status:
+        return [point.status, "-"]
+    return [format_interval(metric, point.differences.get(metric), signed=True), point.verdicts.get(metric) or "-"]
+
+
+def table_model(spec: AblationSpec, rows: Sequence[dict[str, Any]],
+                scenarios: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     """The table as data (header, body strings, groups): the one layout that the .md and .tex renderers share."""
-    axes = [a.split(".", 1)[1] for a in spec.grid]
     pub = published_lookup(spec)
     pub_metrics = published_metrics(spec)
     body = []
-    groups = group_rows(rows, axes)
-    if pub:  # the paper's row order (e.g. N_agent outer, N_map inner); settings it lacks come last, in grid order
-        order = {k: i for i, k in enumerate(pub)}
-        groups.sort(key=lambda g: order.get(tuple(_norm(v) for v in g[0]), len(order)))
-    for key, group in groups:
-        status = _status_text(group)
-        ok = [r for r in group if r["status"] == "ok"]
-        ours = []
-        for m in spec.report.metrics:
-            # Training-side figures (params, memory) exist even when evaluation could not run (out of memory).
-            source = group if m in ("num_parameters", "peak_train_memory_mb", "train_wall_s") else ok
-            text = format_summary(m, summarise([r.get(m) for r in source]))
-            if m == "num_parameters" or not status:
-                ours.append(text)
-            else:  # e.g. the peak memory measured up to the out-of-memory failure
-                ours.append(f"{text} ({status})" if text != "-" else status)
-        pub_row = pub.get(tuple(_norm(v) for v in key))
+    for point in table_points(spec, rows, scenarios):
+        pub_row = pub.get(tuple(norm(v) for v in point.key))
         body.append({
-            "axes": [format_axis(a, v) for a, v in zip(axes, key)],
-            "ours": ours,
+            "axes": [format_axis(a, v) for a, v in zip(axis_names(spec), point.key, strict=True)],
+            "ours": [_ours_cell(point, m) for m in spec.report.metrics],
+            "compare": [c for m in spec.report.compare for c in _comparison_cells(point, m)],
             "paper": [_published_cell(pub_row, m) for m in pub_metrics],
         })
-    return {"axes": axes, "ours_metrics": list(spec.report.metrics), "paper_metrics": pub_metrics, "body": body}
+    return {"axes": axis_names(spec), "ours_metrics": list(spec.report.metrics),
+            "compare_metrics": list(spec.report.compare), "paper_metrics": pub_metrics, "body": body}
 
 
-def describe_ours(spec: AblationSpec, rows: Sequence[dict[str, Any]]) -> str:
-    """One sentence saying what our numbers were measured on (so nobody reads them as WOMD figures)."""
+def describe_ours(spec: AblationSpec, rows: Sequence[dict[str, Any]], scenarios: Sequence[dict[str, Any]] = ()) -> str:
+    """What our numbers were measured on (so nobody reads them as WOMD figures) and how to read the intervals."""
     first = next((r for r in rows if r.get("status") == "ok"), rows[0] if rows else {})
     data = "synthetic WOMD-format data" if spec.data.source == "synth" else f"WOMD ({spec.data.womd_dir})"
     seeds = sorted({r["seed"] for r in rows})
@@ -234,27 +190,51 @@ def describe_ours(spec: AblationSpec, rows: Sequence[dict[str, Any]]) -> str:
     parts = [
         f"{OURS_LABEL}: measured by `niva ablation` on {data}, split `{spec.data.val_split}`",
         f"{first.get('num_val_scenarios', '?')} scenarios x {first.get('rollouts', spec.eval.rollouts)} rollouts",
-        f"metric config {first.get('metric_config', spec.eval.metric_config)}, engine {first.get('engine', spec.eval.engine)}",
+        f"metric config {first.get('metric_config', spec.eval.metric_config)}, "
+        f"engine {first.get('engine', spec.eval.engine)}",
         "profile " + ", ".join(f"`{p}`" for p in sorted({str(r.get("profile")) for r in rows} or {spec.profile})),
-        f"seeds {seeds}" + (" (mean ± sample std over seeds)" if len(seeds) > 1 else ""),
+        f"seeds {seeds}",
     ]
     if memory and "peak_train_memory_mb" in spec.report.metrics:
         parts.append("peak memory measured as " + "; ".join(sorted(memory)))
+    how = ("95 % intervals: " + ("two-stage bootstrap over scenarios and seeds" if scenarios else
+                                 "t-interval over seeds (no per-scenario values)")
+           + f" ({spec.report.bootstrap} replicates); figures measured once per cell (CPU ms, memory, training "
+             "time): t-interval over seeds, none with one seed; parameter counts exact")
+    parts.append(how)
+    if spec.report.compare:
+        directions = ", ".join(f"{METRIC_LABELS[m]} {'higher' if ablation_stats.DIRECTION[m] > 0 else 'lower'}"
+                               for m in spec.report.compare)
+        parts.append(f"Δ: paired difference to the reference row ({reference_label(spec)}) on the same scenarios "
+                     f"and seeds, with its 95 % interval; verdict {ablation_stats.BETTER!r} / "
+                     f"{ablation_stats.WORSE!r} when the interval excludes 0 (better = {directions}), else "
+                     f"{ablation_stats.NO_DIFFERENCE!r}")
     return "; ".join(parts) + "."
 
 
-def render_markdown(spec: AblationSpec, rows: Sequence[dict[str, Any]]) -> str:
-    model = table_model(spec, rows)
+def _compare_headers(spec: AblationSpec, *, tex: bool) -> list[str]:
+    out = []
+    delta = TEX_DELTA if tex else "Δ"
+    for m in spec.report.compare:
+        label = tex_escape(METRIC_LABELS[m]) if tex else METRIC_LABELS[m]
+        out += [f"{delta} {label} vs ref", f"{label} verdict"]
+    return out
+
+
+def render_markdown(spec: AblationSpec, rows: Sequence[dict[str, Any]],
+                    scenarios: Sequence[dict[str, Any]] = ()) -> str:
+    model = table_model(spec, rows, scenarios)
     header = [AXIS_LABELS.get(a, a) for a in model["axes"]]
     header += [f"{METRIC_LABELS[m]} [{OURS_LABEL}]" for m in model["ours_metrics"]]
+    header += [f"{h} [{OURS_LABEL}]" for h in _compare_headers(spec, tex=False)]
     header += [f"{METRIC_LABELS[m]} [{published_module.ABLATION_LABEL}]" for m in model["paper_metrics"]]
     lines = [f"# {spec.title}", ""]
     if spec.report.caption:
         lines += [spec.report.caption, ""]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in model["body"]:
-        lines.append("| " + " | ".join(row["axes"] + row["ours"] + row["paper"]) + " |")
-    lines += ["", describe_ours(spec, rows)]
+        lines.append("| " + " | ".join(row["axes"] + row["ours"] + row["compare"] + row["paper"]) + " |")
+    lines += ["", describe_ours(spec, rows, scenarios)]
     if model["paper_metrics"]:
         lines.append(
             f"{published_module.ABLATION_LABEL}: the paper's figures as printed (WOMD validation split, 32 rollouts, "
@@ -264,133 +244,56 @@ def render_markdown(spec: AblationSpec, rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _tex_escape(text: str) -> str:
-    return (text.replace("\\", "\\textbackslash{}").replace("_", "\\_").replace("%", "\\%").replace("&", "\\&")
-            .replace("#", "\\#").replace("±", "$\\pm$"))
-
-
-def render_latex(spec: AblationSpec, rows: Sequence[dict[str, Any]]) -> str:
-    """A booktabs table with two column groups: ours | paper (WOMD val, published)."""
-    model = table_model(spec, rows)
-    n_axes, n_ours, n_paper = len(model["axes"]), len(model["ours_metrics"]), len(model["paper_metrics"])
+def render_latex(spec: AblationSpec, rows: Sequence[dict[str, Any]], scenarios: Sequence[dict[str, Any]] = ()) -> str:
+    """A booktabs table with two column groups: ours (with the comparison columns) | paper (WOMD val, published)."""
+    model = table_model(spec, rows, scenarios)
+    n_axes, n_paper = len(model["axes"]), len(model["paper_metrics"])
+    n_ours = len(model["ours_metrics"]) + 2 * len(model["compare_metrics"])
     cols = "l" * n_axes + "|" + "r" * n_ours + ("|" + "r" * n_paper if n_paper else "")
     group = [f"\\multicolumn{{{n_axes}}}{{c}}{{}}", f"\\multicolumn{{{n_ours}}}{{c}}{{{OURS_LABEL}}}"]
     if n_paper:
-        group.append(f"\\multicolumn{{{n_paper}}}{{c}}{{{_tex_escape(published_module.ABLATION_LABEL)}}}")
-    header = [AXIS_LABELS_TEX.get(a, _tex_escape(a)) for a in model["axes"]]
-    header += [_tex_escape(METRIC_LABELS[m]) for m in model["ours_metrics"] + model["paper_metrics"]]
+        group.append(f"\\multicolumn{{{n_paper}}}{{c}}{{{tex_escape(published_module.ABLATION_LABEL)}}}")
+    header = [AXIS_LABELS_TEX.get(a, tex_escape(a)) for a in model["axes"]]
+    header += [tex_escape(METRIC_LABELS[m]) for m in model["ours_metrics"]]
+    header += _compare_headers(spec, tex=True)
+    header += [tex_escape(METRIC_LABELS[m]) for m in model["paper_metrics"]]
     out = [
-        "% Generated by `niva ablation` from results.csv; do not edit by hand.",
+        "% Generated by `niva ablation` from results.csv and scenarios.csv; do not edit by hand.",
         "\\begin{table}[t]", "\\centering", f"\\begin{{tabular}}{{{cols}}}", "\\toprule",
         " & ".join(group) + " \\\\",
         " & ".join(header) + " \\\\", "\\midrule",
     ]
     for row in model["body"]:
-        out.append(" & ".join(_tex_escape(c) for c in row["axes"] + row["ours"] + row["paper"]) + " \\\\")
+        out.append(" & ".join(tex_escape(c) for c in row["axes"] + row["ours"] + row["compare"] + row["paper"])
+                   + " \\\\")
+    caption = tex_escape(describe_ours(spec, rows, scenarios)).replace("Δ", TEX_DELTA)
     out += ["\\bottomrule", "\\end{tabular}",
-            f"\\caption{{{_tex_escape(spec.title)}. {_tex_escape(describe_ours(spec, rows))}}}",
+            f"\\caption{{{tex_escape(spec.title)}. {caption}}}",
             f"\\label{{tab:ablation-{spec.name}}}", "\\end{table}"]
     return "\n".join(out) + "\n"
 
 
-# ------------------------------------------------------------------------------------------------ plot
-def render_plot(spec: AblationSpec, rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Panels per metric; the top row is ours, the bottom row the paper's published figures, never overlaid."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    x_axis = spec.report.plot_x.split(".", 1)[1]
-    series_axis = spec.report.plot_series.split(".", 1)[1] if spec.report.plot_series else None
-    metrics = list(spec.report.plot_metrics)
-    pub = list(published_lookup(spec).items())
-    pub_axes = [a.split(".", 1)[1] for a in spec.grid]
-    has_paper = any(any(m in r for m in metrics) for _, r in pub)
-    xs = list(dict.fromkeys(r[x_axis] for r in rows)) or [_norm(v) for v in spec.grid[spec.report.plot_x]]
-    series = list(dict.fromkeys(r[series_axis] for r in rows)) if series_axis else [None]
-    nrows = 2 if has_paper else 1
-    fig, axes = plt.subplots(nrows, len(metrics), figsize=(4.2 * len(metrics), 3.3 * nrows), squeeze=False)
-    for j, metric in enumerate(metrics):
-        ax = axes[0][j]
-        for s in series:
-            means, stds = [], []
-            for x in xs:
-                sel = [r for r in rows if r[x_axis] == x and (series_axis is None or r[series_axis] == s)]
-                source = sel if metric in ("num_parameters", "peak_train_memory_mb") else \
-                    [r for r in sel if r["status"] == "ok"]
-                summ = summarise([r.get(metric) for r in source])
-                means.append(summ[0] if summ else float("nan"))
-                stds.append(summ[1] or 0.0 if summ else 0.0)
-            label = f"{AXIS_LABELS.get(series_axis, series_axis)}={s}" if series_axis else OURS_LABEL
-            ax.errorbar(range(len(xs)), means, yerr=stds, marker="o", capsize=3, label=label)
-            for i, x in enumerate(xs):
-                failed = [r for r in rows if r[x_axis] == x and (series_axis is None or r[series_axis] == s)
-                          and r["status"] != "ok"]
-                if not failed:
-                    continue
-                text = failed[0]["status"].replace("_", " ")
-                if math.isfinite(means[i]):  # a training-side figure measured before the failure
-                    ax.plot([i], [means[i]], "x", color="tab:red", markersize=10)
-                    ax.annotate(text, (i, means[i]), textcoords="offset points", xytext=(-4, 6), fontsize=7,
-                                ha="right", color="tab:red")
-                else:
-                    ax.text(i, 0.5, text, transform=ax.get_xaxis_transform(), rotation=90, fontsize=8,
-                            ha="center", va="center", color="tab:red")
-        ax.set_title(f"{METRIC_LABELS[metric]}\n[{OURS_LABEL}]", fontsize=9)
-        ax.set_xlim(-0.5, len(xs) - 0.5)
-        ax.set_xticks(range(len(xs)), [format_axis(x_axis, x) for x in xs])
-        ax.set_xlabel(AXIS_LABELS.get(x_axis, x_axis))
-        ax.grid(alpha=0.3)
-        if series_axis or j == 0:
-            ax.legend(fontsize=7)
-        if has_paper:
-            pax = axes[1][j]
-            for s in series:
-                pts = []
-                for i, x in enumerate(xs):
-                    for key, r in pub:
-                        kd = dict(zip(pub_axes, key))
-                        if kd.get(x_axis) == _norm(x) and (series_axis is None or kd.get(series_axis) == _norm(s)):
-                            if isinstance(r.get(metric), (int, float)):
-                                pts.append((i, r[metric]))
-                            elif "status" in r and any(isinstance(q.get(metric), (int, float)) for _, q in pub):
-                                pax.text(i, 0.5, r["status"], transform=pax.get_xaxis_transform(), rotation=90,
-                                         fontsize=8, ha="center", va="center", color="tab:red")
-                if pts:
-                    label = f"{AXIS_LABELS.get(series_axis, series_axis)}={s}" if series_axis else "paper"
-                    pax.plot([p[0] for p in pts], [p[1] for p in pts], "s--", color="0.35" if not series_axis
-                             else None, label=label)
-            pax.set_title(f"{METRIC_LABELS[metric]}\n[{published_module.ABLATION_LABEL}]", fontsize=9)
-            pax.set_xlim(-0.5, len(xs) - 0.5)
-            pax.set_xticks(range(len(xs)), [format_axis(x_axis, x) for x in xs])
-            pax.set_xlabel(AXIS_LABELS.get(x_axis, x_axis))
-            pax.grid(alpha=0.3)
-            if not any(isinstance(r.get(metric), (int, float)) for _, r in pub):
-                pax.text(0.5, 0.5, "not reported", transform=pax.transAxes, ha="center", va="center")
-            elif series_axis and pax.get_legend_handles_labels()[0]:
-                pax.legend(fontsize=7)
-    profiles = sorted({str(r.get("profile")) for r in rows}) or [spec.profile]
-    fig.suptitle(f"{spec.title}  (ours: profile {', '.join(profiles)})", fontsize=10)
-    fig.tight_layout()
-    atomic_write_with(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)
-    return path
+def table_csv_rows(spec: AblationSpec, points: Sequence[GridPoint]) -> list[dict[str, Any]]:
+    """``table.csv``: the table's numbers unformatted, one row per grid point."""
+    out = []
+    for p in points:
+        row: dict[str, Any] = dict(zip(axis_names(spec), p.key, strict=True))
+        row.update(reference=p.is_reference, status=p.status or "ok", n_seeds=len({r["seed"] for r in p.rows}))
+        for m in spec.report.metrics:
+            iv = p.cells.get(m)
+            row.update({m: iv.value if iv else None, f"{m}_lo": iv.lo if iv else None,
+                        f"{m}_hi": iv.hi if iv else None, f"{m}_interval": iv.method if iv else None,
+                        f"{m}_n_scenarios": iv.n_scenarios if iv else None})
+        for m in spec.report.compare:
+            d = p.differences.get(m)
+            row.update({f"delta_{m}": d.value if d else None, f"delta_{m}_lo": d.lo if d else None,
+                        f"delta_{m}_hi": d.hi if d else None,
+                        f"verdict_{m}": REFERENCE_TEXT if p.is_reference else p.verdicts.get(m)})
+        out.append(row)
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ provenance
-def git_state(cwd: Path | None = None) -> dict[str, Any]:
-    def git(*args: str) -> str | None:
-        try:
-            return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10,
-                                  check=True).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return None
-
-    status = git("status", "--porcelain")
-    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(status) if status is not None else None}
-
-
 def package_versions() -> dict[str, str | None]:
     """Versions from installed metadata (no import of TensorFlow just to ask)."""
     from importlib import metadata
@@ -433,7 +336,7 @@ def provenance(result: Any) -> dict[str, Any]:
         "spec_path": spec.source,
         "spec_hash": spec.spec_hash(),
         "spec_resolved": spec.to_json_dict(),
-        "git": git_state(),
+        "git": git_state().as_dict(),
         "data_manifest": result.data.manifest if result.data is not None else None,
         "packages": package_versions(),
         "machine": machine_info(),
@@ -444,7 +347,10 @@ def provenance(result: Any) -> dict[str, Any]:
             {"cell_key": c["cell_key"], "status": c["status"], "model_key": c.get("model_key"),
              "model_reused": c.get("model_reused"), "wall_s": c.get("wall_s"), "finished_at": c.get("finished_at"),
              "train_wall_s": c.get("train", {}).get("train_wall_s"), "memory_measure": c.get("train", {}).get(
-                 "memory_measure"), "checkpoint": c.get("train", {}).get("checkpoint")}
+                 "memory_measure"), "checkpoint": c.get("train", {}).get("checkpoint"),
+             "model_source": (c.get("train", {}).get("info") or {}).get("source", "trained"),
+             "stop": (c.get("train", {}).get("info") or {}).get("stop"),
+             "evaluation_shared_from": (c.get("evaluation") or {}).get("shared_from")}
             for c in result.cells
         ],
         "published_source": published_module.SOURCE if spec.report.published else None,
@@ -452,21 +358,34 @@ def provenance(result: Any) -> dict[str, Any]:
 
 
 def write_reports(result: Any) -> dict[str, Path]:
-    """All five outputs of a job, each written atomically."""
+    """Every output of a job, each written atomically; the tables and plots are rendered from the CSV files just
+    written, exactly as a later rebuild would."""
     spec: AblationSpec = result.spec
     out: Path = result.out_dir
-    rows = results_rows(result.cells, spec)
     paths = {
         "results": out / "results.csv",
+        "scenarios": out / "scenarios.csv",
+        "curves": out / "curves.csv",
         "table_md": out / "table.md",
         "table_tex": out / "table.tex",
+        "table_csv": out / "table.csv",
         "plot": out / f"{spec.name}.png",
+        "curves_plot": out / f"{spec.name}_curves.png",
         "provenance": out / "provenance.json",
     }
-    write_results_csv(rows, csv_columns(spec), paths["results"])
-    rows = read_results_csv(paths["results"])  # render from the file, exactly as a later rebuild would
-    atomic_write_text(paths["table_md"], render_markdown(spec, rows))
-    atomic_write_text(paths["table_tex"], render_latex(spec, rows))
-    render_plot(spec, rows, paths["plot"])
+    write_results_csv(results_rows(result.cells, spec), csv_columns(spec), paths["results"])
+    scenarios = scenario_rows(result.cells)
+    write_results_csv(scenarios, scenario_columns(scenarios), paths["scenarios"])
+    curves = curve_rows(result.cells)
+    write_results_csv(curves, list(dict.fromkeys(k for r in curves for k in r)) or ["cell_key"], paths["curves"])
+    rows, scenarios, curves = (read_results_csv(paths[k]) for k in ("results", "scenarios", "curves"))
+    points = table_points(spec, rows, scenarios)
+    atomic_write_text(paths["table_md"], render_markdown(spec, rows, scenarios))
+    atomic_write_text(paths["table_tex"], render_latex(spec, rows, scenarios))
+    table = table_csv_rows(spec, points)
+    write_results_csv(table, list(dict.fromkeys(k for r in table for k in r)), paths["table_csv"])
+    ablation_plot.render_plot(spec, rows, points, paths["plot"])
+    if ablation_plot.render_curves(spec, curves, paths["curves_plot"]) is None:
+        paths.pop("curves_plot")  # no model of this job validated during training
     atomic_write_text(paths["provenance"], json.dumps(provenance(result), indent=2, default=str))
     return paths

@@ -6,8 +6,11 @@ seeds) lives in one reviewed file, and its hash goes into the provenance of ever
 ``profiles`` mapping (``quick``, ``paper``, ...) of overrides that are deep-merged over the base before
 validation, so the two profiles cannot drift apart in anything they do not deliberately change.
 
-Errors name the file and the dotted field (``bench/ablations/blocks.yaml: train.max_steps: expected an integer
->= 1, got 'ten'``), because a typo in a spec should cost seconds, not a failed overnight job.
+The sections (``data``, ``train``, ``eval``, ``report``) are checked by one generic :func:`from_mapping` against
+their dataclasses: the fields' names, types and defaults, plus the bounds a type cannot say (``minimum``,
+``choices``, ``positive``) in the field's metadata. Only checks across fields are written out in
+:func:`build_spec`. Errors name the file and the dotted field (``bench/ablations/blocks.yaml: train.max_steps:
+expected an integer >= 1, got 'ten'``), because a typo in a spec should cost seconds, not a failed overnight job.
 """
 
 from __future__ import annotations
@@ -18,48 +21,53 @@ import hashlib
 import json
 import os
 import re
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
+
 from niva.errors import NivaError
+from niva.jobs.ablation_stats import DIRECTION
+from niva.model.early_stop import PlateauRule
+from niva.wosac.aggregate import BUCKET_NAMES
 
 # Axis prefix -> which stage the value goes to. train.* axes change the trained model (one model per value);
 # eval.* axes change only the evaluation of a model (the neighbourhood ablation: one model, many evaluations).
 AXIS_STAGES = ("train", "eval")
 # eval.* axes the evaluation stage understands (run-time arguments of the NIVA policy).
 EVAL_AXES = ("n_map", "n_agent")
-# train.* axes handled by the job itself rather than passed to NivaConfig.
-TRAIN_JOB_AXES = ("data_ratio",)
 ENGINES = ("fast", "official", "auto")
 DATA_SOURCES = ("synth", "womd")
 DEVICES = ("auto", "cpu", "cuda")
 
-# Metric columns a table or plot may name: the aggregate names of the harness (docs/ARCHITECTURE.md) plus the
-# figures the ablation job measures itself.
-AGGREGATE_METRICS = (
-    "realism_meta_metric",
-    "kinematic_metrics",
-    "interactive_metrics",
-    "map_based_metrics",
-    "min_ade",
-    "simulated_collision_rate",
-    "simulated_offroad_rate",
-    "simulated_traffic_light_violation_rate",
-)
+# Metric columns a table or plot may name: the aggregator's bucket names (the official SimAgentsBucketedMetrics
+# fields) plus the figures the ablation job measures itself.
 JOB_METRICS = (
     "ms_per_scenario",
     "cpu_ms_per_scenario",
     "num_parameters",
     "peak_train_memory_mb",
+    "probe_peak_rss_mb",  # the memory probe (train.memory_probe_steps): CPU peak-RSS rise of a training batch
+    "probe_peak_gpu_mb",  # the same batches on the GPU (torch.cuda.max_memory_allocated), where one is present
     "train_wall_s",
 )
-KNOWN_METRICS = AGGREGATE_METRICS + JOB_METRICS
+RATIO_BUDGETS = ("epochs", "steps")
+KNOWN_METRICS = BUCKET_NAMES + JOB_METRICS
+
+T = TypeVar("T")
 
 
 class SpecError(ValueError, NivaError):
     """A job spec is missing, does not parse, or has an invalid field (the message names file and field)."""
+
+
+def _checked(default: Any, **bounds: Any) -> Any:
+    """A field with bounds for :func:`from_mapping`: ``minimum`` (integers), ``choices`` (strings), ``positive``
+    (numbers)."""
+    return field(default=default, metadata=bounds)
 
 
 @dataclass(frozen=True)
@@ -67,16 +75,16 @@ class DataSpec:
     """Where the scenarios come from. ``synth``: generated on first use into ``synth_dir``; ``womd``: a real
     download laid out as Waymo ships it (``womd_dir/training``, ``womd_dir/validation``)."""
 
-    source: str = "synth"
+    source: str = _checked("synth", choices=DATA_SOURCES)
     synth_dir: str = "data/synth"
     synth_profile: str = "default"
-    synth_seed: int = 0
+    synth_seed: int = _checked(0, minimum=0)
     womd_dir: str | None = None
     train_split: str = "training"
     val_split: str = "validation"
     cache_dir: str | None = None  # the preprocessed training cache (default: data/cache/<name of the data dir>)
-    max_val_scenarios: int | None = None
-    workers: int = 2  # processes for generating and preprocessing
+    max_val_scenarios: int | None = _checked(None, minimum=1)
+    workers: int = _checked(2, minimum=1)  # processes for generating and preprocessing
 
 
 @dataclass(frozen=True)
@@ -86,14 +94,37 @@ class TrainSpec:
 
     profile: str = "cpu"
     config: dict[str, Any] = field(default_factory=dict)
-    max_steps: int | None = None
-    epochs: float | None = None
-    batch_size: int | None = None
-    device: str = "auto"
+    max_steps: int | None = _checked(None, minimum=1)
+    epochs: float | None = _checked(None, positive=True)
+    batch_size: int | None = _checked(None, minimum=1)
+    device: str = _checked("auto", choices=DEVICES)
     launcher: str | None = None
     tensorboard: bool = True
-    torch_threads: int | None = None  # torch.set_num_threads for training (None: PyTorch's default)
+    torch_threads: int | None = _checked(None, minimum=1)  # torch.set_num_threads for training (None: default)
     isolate: bool = True  # train each model in a fresh process: a clean memory baseline, and a crash is contained
+    # The validation NLL during training (on the validation split's cache, NivaConfig.eval_scenarios of it): the
+    # curve each cell keeps, and what the plateau rule reads.
+    validate: bool = False
+    # The convergence criterion (niva.model.early_stop.PlateauRule): the teacher-forced stage ends once the best
+    # validation NLL improved by less than plateau_min_delta nats over the last plateau_evals evaluations, or at
+    # the schedule's max steps (the cap), whichever comes first. Both or neither; needs validate.
+    plateau_min_delta: float | None = _checked(None, positive=True)
+    plateau_evals: int | None = _checked(None, minimum=1)
+    # What a data ratio < 1 keeps equal: "epochs" (the paper's setup: a smaller subset gets proportionally fewer
+    # steps) or "steps" (every ratio the same optimiser budget). See niva.jobs.ablation_budget.
+    ratio_budget: str = _checked("epochs", choices=RATIO_BUDGETS)
+    # Use the shipped default checkpoint (models/niva_cpu.pt) for a cell whose model equals it (same config
+    # fingerprint, data, ratio, device, and a plateau rule that would not have stopped it earlier) instead of
+    # training it again: niva.jobs.ablation_models.shipped_model.
+    reuse_shipped: bool = False
+    # Measure each model's training memory on a fixed set of batches (this many teacher-forced and as many
+    # fine-tuning steps, in a fresh process): CPU peak RSS, and GPU memory where a GPU is present.
+    memory_probe_steps: int | None = _checked(None, minimum=1)
+
+    def plateau_rule(self) -> PlateauRule | None:
+        if self.plateau_min_delta is None or self.plateau_evals is None:
+            return None
+        return PlateauRule(min_delta=self.plateau_min_delta, evals=self.plateau_evals)
 
 
 @dataclass(frozen=True)
@@ -101,14 +132,14 @@ class EvalSpec:
     """How each cell is evaluated: closed-loop rollouts of the trained NIVA policy, scored with a metric config.
     ``workers``: scoring processes (official engine); ``batch_size``: scenarios simulated together."""
 
-    rollouts: int = 32
+    rollouts: int = _checked(32, minimum=1)
     metric_config: str = "2024"
-    engine: str = "auto"
-    device: str = "auto"
-    workers: int = 1
-    batch_size: int = 8
-    warmup_scenarios: int = 1
-    torch_threads: int | None = None  # torch.set_num_threads while rolling out (recorded with ms/scenario)
+    engine: str = _checked("auto", choices=ENGINES)
+    device: str = _checked("auto", choices=DEVICES)
+    workers: int = _checked(1, minimum=1)
+    batch_size: int = _checked(8, minimum=1)
+    warmup_scenarios: int = _checked(1, minimum=0)
+    torch_threads: int | None = _checked(None, minimum=1)  # torch.set_num_threads while rolling out
 
 
 @dataclass(frozen=True)
@@ -119,10 +150,24 @@ class ReportSpec:
     metrics: tuple[str, ...] = ("realism_meta_metric", "min_ade")
     published: str | None = None
     published_keys: dict[str, str] = field(default_factory=dict)
-    plot_x: str | None = None
+    plot_x: str | None = None  # resolved by build_spec: the first grid axis
     plot_series: str | None = None
-    plot_metrics: tuple[str, ...] = ()
+    plot_metrics: tuple[str, ...] = ()  # resolved by build_spec: the table's metrics
     caption: str = ""
+    # The row every other row is compared with (paired difference, verdict): {axis: value} for every grid axis;
+    # resolved by build_spec (default: the first grid point).
+    reference: dict[str, Any] = field(default_factory=dict)
+    # The metrics that get a paired difference and a verdict column (default: realism and minADE, where shown).
+    compare: tuple[str, ...] = ()
+    bootstrap: int = _checked(2000, minimum=100)  # bootstrap replicates per interval (seeded: same table every run)
+
+
+@dataclass(frozen=True)
+class ScheduleSpec:
+    """How the cells run on this machine: ``slots`` trainings / evaluations side by side, each in its own process
+    (one per core on the 2-core box); 1 = one after the other, in plan order."""
+
+    slots: int = _checked(1, minimum=1)
 
 
 @dataclass(frozen=True)
@@ -138,6 +183,7 @@ class AblationSpec:
     train: TrainSpec
     eval: EvalSpec
     report: ReportSpec
+    schedule: ScheduleSpec
     profile: str
     source: str
     description: str = ""
@@ -152,17 +198,12 @@ class AblationSpec:
         payload.pop("source", None)
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
-    @property
-    def train_axes(self) -> tuple[str, ...]:
-        return tuple(a for a in self.grid if a.startswith("train."))
 
-    @property
-    def eval_axes(self) -> tuple[str, ...]:
-        return tuple(a for a in self.grid if a.startswith("eval."))
-
-
-_SECTIONS: dict[str, type] = {"data": DataSpec, "train": TrainSpec, "eval": EvalSpec, "report": ReportSpec}
-_TOP_LEVEL = {"name", "title", "description", "grid", "seeds", "profiles", *_SECTIONS}
+_SPEC_TYPES = typing.get_type_hints(AblationSpec)
+_SECTIONS: dict[str, type] = {name: t for name, t in _SPEC_TYPES.items() if dataclasses.is_dataclass(t)}
+# The YAML's top-level keys: the spec's fields but the two load_spec sets itself, plus the profiles.
+_TOP_LEVEL = (set(_SPEC_TYPES) - {"profile", "source"}) | {"profiles"}
+_PROFILE_OVERRIDES = _TOP_LEVEL - {"profiles", "name"}
 _ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
@@ -206,13 +247,9 @@ class _Fail:
         raise SpecError(f"{self.source}: {where}: {message}")
 
 
-def _int(value: Any, where: str, fail: _Fail, *, minimum: int | None = None, optional: bool = False) -> int | None:
-    if value is None and optional:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int):
+def _int(value: Any, where: str, fail: _Fail, *, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or (minimum is not None and value < minimum):
         fail(where, f"expected an integer{'' if minimum is None else f' >= {minimum}'}, got {value!r}")
-    if minimum is not None and value < minimum:
-        fail(where, f"expected an integer >= {minimum}, got {value}")
     return value
 
 
@@ -222,47 +259,78 @@ def _bool(value: Any, where: str, fail: _Fail) -> bool:
     return value
 
 
-def _num(value: Any, where: str, fail: _Fail, *, optional: bool = False) -> float | None:
-    if value is None and optional:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-        fail(where, f"expected a positive number, got {value!r}")
+def _num(value: Any, where: str, fail: _Fail, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (positive and value <= 0):
+        fail(where, f"expected a {'positive ' if positive else ''}number, got {value!r}")
     return float(value)
 
 
 def _str(value: Any, where: str, fail: _Fail, *, choices: tuple[str, ...] | None = None,
-         optional: bool = False) -> str | None:
-    if value is None and optional:
-        return None
+         allow_empty: bool = False) -> str:
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         value = str(value)  # e.g. metric_config: 2024 written without quotes
-    if not isinstance(value, str) or not value:
-        fail(where, f"expected a non-empty string, got {value!r}")
+    if not isinstance(value, str) or not (value or allow_empty):
+        fail(where, f"expected a {'' if allow_empty else 'non-empty '}string, got {value!r}")
     if choices is not None and value not in choices:
         fail(where, f"expected one of {list(choices)}, got {value!r}")
     return value
 
 
-def _section(raw: Any, name: str, fail: _Fail) -> dict[str, Any]:
-    cls = _SECTIONS[name]
+def _scalar(value: Any, kind: Any, where: str, fail: _Fail, **bounds: Any) -> Any:
+    if kind is Any:
+        return value
+    if kind is bool:
+        return _bool(value, where, fail)
+    if kind is int:
+        return _int(value, where, fail, **bounds)
+    if kind is float:
+        return _num(value, where, fail, **bounds)
+    if kind is str:
+        return _str(value, where, fail, **bounds)
+    raise TypeError(f"{where}: a spec field of type {kind} has no check")
+
+
+def _field_value(value: Any, kind: Any, spec_field: dataclasses.Field, where: str, fail: _Fail) -> Any:
+    """``value`` checked against the field's type (optional, mapping, list or scalar) and its bounds."""
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):  # ``X | None``: None is allowed
+        if value is None:
+            return None
+        (kind,) = [a for a in args if a is not type(None)]
+        args = typing.get_args(kind)
+    origin = typing.get_origin(kind)
+    if origin is dict:
+        if value is None:  # an empty YAML mapping (``config:`` with nothing under it)
+            return {}
+        if not isinstance(value, dict):
+            fail(where, f"expected a mapping, got {type(value).__name__}")
+        key_kind, value_kind = args
+        return {_scalar(k, key_kind, where, fail): _scalar(v, value_kind, f"{where}.{k}", fail)
+                for k, v in value.items()}
+    if origin is tuple:
+        if not isinstance(value, list) or not value:
+            fail(where, f"expected a non-empty list, got {value!r}")
+        return tuple(_scalar(v, args[0], f"{where}[{i}]", fail) for i, v in enumerate(value))
+    bounds = dict(spec_field.metadata)
+    if kind is str:
+        bounds["allow_empty"] = spec_field.default == ""  # a field that defaults to "" may be left empty
+    return _scalar(value, kind, where, fail, **bounds)
+
+
+def from_mapping(cls: type[T], raw: Any, where: str, fail: _Fail) -> T:
+    """A YAML mapping (None: all defaults) -> the frozen dataclass ``cls``. Unknown keys are errors; every given
+    value is checked against its field's type and metadata bounds; absent keys take the dataclass's defaults."""
     if raw is None:
-        return {}
+        raw = {}
     if not isinstance(raw, dict):
-        fail(name, f"expected a mapping, got {type(raw).__name__}")
-    known = {f.name for f in dataclasses.fields(cls)}
+        fail(where, f"expected a mapping, got {type(raw).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in raw:
-        if key not in known:
-            fail(f"{name}.{key}", f"unknown field; {name} takes {sorted(known)}")
-    return dict(raw)
-
-
-def _metric_list(value: Any, where: str, fail: _Fail) -> tuple[str, ...]:
-    if not isinstance(value, list) or not value:
-        fail(where, "expected a non-empty list of metric names")
-    for i, m in enumerate(value):
-        if m not in KNOWN_METRICS:
-            fail(f"{where}[{i}]", f"unknown metric {m!r}; known: {list(KNOWN_METRICS)}")
-    return tuple(value)
+        if key not in fields:
+            fail(f"{where}.{key}", f"unknown field; {where} takes {sorted(fields)}")
+    kinds = typing.get_type_hints(cls)
+    return cls(**{name: _field_value(raw[name], kinds[name], f, f"{where}.{name}", fail)
+                  for name, f in fields.items() if name in raw})
 
 
 def _validate_grid(raw: Any, fail: _Fail) -> dict[str, tuple[Any, ...]]:
@@ -292,6 +360,54 @@ def _validate_grid(raw: Any, fail: _Fail) -> dict[str, tuple[Any, ...]]:
     return grid
 
 
+def _resolve_report(report: ReportSpec, grid: dict[str, tuple[Any, ...]], fail: _Fail) -> ReportSpec:
+    """Metric names, the published table, and the axes the plot uses; the plot's defaults filled in."""
+    from niva.wosac import published as published_module
+
+    for name in ("metrics", "plot_metrics"):
+        for i, metric in enumerate(getattr(report, name)):
+            if metric not in KNOWN_METRICS:
+                fail(f"report.{name}[{i}]", f"unknown metric {metric!r}; known: {list(KNOWN_METRICS)}")
+    if report.published is not None and report.published not in published_module.ABLATIONS:
+        fail("report.published",
+             f"no published table {report.published!r}; known: {sorted(published_module.ABLATIONS)}")
+    if any(k not in grid for k in report.published_keys):
+        fail("report.published_keys", f"expected a mapping from grid axes {list(grid)} to published keys")
+    plot_x = report.plot_x or next(iter(grid))
+    if plot_x not in grid:
+        fail("report.plot_x", f"must be one of the grid axes {list(grid)}, got {plot_x!r}")
+    if report.plot_series is not None and (report.plot_series not in grid or report.plot_series == plot_x):
+        fail("report.plot_series",
+             f"must be a grid axis other than plot_x ({list(grid)}), got {report.plot_series!r}")
+    reference = dict(report.reference) or {axis: values[0] for axis, values in grid.items()}
+    if set(reference) != set(grid):
+        fail("report.reference", f"names one value for every grid axis {list(grid)}, got {sorted(reference)}")
+    for axis, value in list(reference.items()):
+        matches = [v for v in grid[axis] if v == value]
+        if not matches:
+            fail(f"report.reference.{axis}", f"{value!r} is not one of the grid's values {list(grid[axis])}")
+        reference[axis] = matches[0]  # the grid's own spelling (1 -> 1.0), as the rows carry it
+    compare = report.compare or tuple(m for m in ("realism_meta_metric", "min_ade") if m in report.metrics)
+    for i, metric in enumerate(compare):
+        if metric not in report.metrics or metric not in DIRECTION:
+            fail(f"report.compare[{i}]", f"{metric!r} must be one of report.metrics with a better direction "
+                                         f"({[m for m in report.metrics if m in DIRECTION]})")
+    return dataclasses.replace(report, plot_x=plot_x, plot_metrics=report.plot_metrics or report.metrics,
+                               reference={axis: reference[axis] for axis in grid}, compare=tuple(compare))
+
+
+def _check_train(train: TrainSpec, fail: _Fail) -> None:
+    """The training options that only make sense together."""
+    if (train.plateau_min_delta is None) != (train.plateau_evals is None):
+        fail("train.plateau_evals" if train.plateau_evals is None else "train.plateau_min_delta",
+             "the plateau rule needs both plateau_min_delta and plateau_evals")
+    if train.plateau_rule() is not None and not train.validate:
+        fail("train.validate", "the plateau rule reads the validation NLL: set validate: true")
+    if train.launcher and (train.validate or train.memory_probe_steps):
+        fail("train.launcher", "validate and memory_probe_steps run with the in-process trainer only; "
+                               "leave them out of a launcher profile")
+
+
 def build_spec(raw: dict[str, Any], *, profile: str, source: str) -> AblationSpec:
     """Validate a parsed spec (profile not yet applied) and resolve it for ``profile``."""
     fail = _Fail(source)
@@ -309,8 +425,8 @@ def build_spec(raw: dict[str, Any], *, profile: str, source: str) -> AblationSpe
     if not isinstance(override, dict):
         fail(f"profiles.{profile}", "expected a mapping of overrides")
     for key in override:
-        if key not in _TOP_LEVEL - {"profiles", "name"}:
-            fail(f"profiles.{profile}.{key}", "a profile may override grid, seeds, data, train, eval, report, title")
+        if key not in _PROFILE_OVERRIDES:
+            fail(f"profiles.{profile}.{key}", f"a profile may override {', '.join(sorted(_PROFILE_OVERRIDES))}")
     merged = deep_merge({k: v for k, v in raw.items() if k != "profiles"}, override)
     merged = _expand_env(merged, "", fail)
 
@@ -326,94 +442,24 @@ def build_spec(raw: dict[str, Any], *, profile: str, source: str) -> AblationSpe
     if len(set(seeds)) != len(seeds):
         fail("seeds", f"duplicate seeds in {list(seeds)}")
 
-    d = _section(merged.get("data"), "data", fail)
-    data = DataSpec(
-        source=_str(d.get("source", "synth"), "data.source", fail, choices=DATA_SOURCES),
-        synth_dir=_str(d.get("synth_dir", DataSpec.synth_dir), "data.synth_dir", fail),
-        synth_profile=_str(d.get("synth_profile", DataSpec.synth_profile), "data.synth_profile", fail),
-        synth_seed=_int(d.get("synth_seed", 0), "data.synth_seed", fail, minimum=0),
-        womd_dir=_str(d.get("womd_dir"), "data.womd_dir", fail, optional=True),
-        train_split=_str(d.get("train_split", "training"), "data.train_split", fail),
-        val_split=_str(d.get("val_split", "validation"), "data.val_split", fail),
-        cache_dir=_str(d.get("cache_dir"), "data.cache_dir", fail, optional=True),
-        max_val_scenarios=_int(d.get("max_val_scenarios"), "data.max_val_scenarios", fail, minimum=1,
-                               optional=True),
-        workers=_int(d.get("workers", 2), "data.workers", fail, minimum=1),
-    )
+    sections = {key: from_mapping(cls, merged.get(key), key, fail) for key, cls in _SECTIONS.items()}
+    data, train = sections["data"], sections["train"]
     if data.source == "womd" and not data.womd_dir:
         fail("data.womd_dir", "data.source is 'womd' but no womd_dir is given (e.g. womd_dir: ${WOMD})")
-
-    t = _section(merged.get("train"), "train", fail)
-    config = t.get("config") or {}
-    if not isinstance(config, dict):
-        fail("train.config", "expected a mapping of NivaConfig field -> value")
-    train = TrainSpec(
-        profile=_str(t.get("profile", "cpu"), "train.profile", fail),
-        config=dict(config),
-        max_steps=_int(t.get("max_steps"), "train.max_steps", fail, minimum=1, optional=True),
-        epochs=_num(t.get("epochs"), "train.epochs", fail, optional=True),
-        batch_size=_int(t.get("batch_size"), "train.batch_size", fail, minimum=1, optional=True),
-        device=_str(t.get("device", "auto"), "train.device", fail, choices=DEVICES),
-        launcher=_str(t.get("launcher"), "train.launcher", fail, optional=True),
-        tensorboard=_bool(t.get("tensorboard", True), "train.tensorboard", fail),
-        torch_threads=_int(t.get("torch_threads"), "train.torch_threads", fail, minimum=1, optional=True),
-        isolate=_bool(t.get("isolate", True), "train.isolate", fail),
-    )
     for axis in grid:
-        if axis.startswith("train.") and axis[len("train."):] in config:
+        if axis.startswith("train.") and axis[len("train."):] in train.config:
             fail(f"train.config.{axis[len('train.'):]}", f"is swept by grid.{axis}; set it in one place only")
-
-    e = _section(merged.get("eval"), "eval", fail)
-    evaluation = EvalSpec(
-        rollouts=_int(e.get("rollouts", 32), "eval.rollouts", fail, minimum=1),
-        metric_config=_str(e.get("metric_config", "2024"), "eval.metric_config", fail),
-        engine=_str(e.get("engine", "auto"), "eval.engine", fail, choices=ENGINES),
-        device=_str(e.get("device", "auto"), "eval.device", fail, choices=DEVICES),
-        workers=_int(e.get("workers", 1), "eval.workers", fail, minimum=1),
-        batch_size=_int(e.get("batch_size", 8), "eval.batch_size", fail, minimum=1),
-        warmup_scenarios=_int(e.get("warmup_scenarios", 1), "eval.warmup_scenarios", fail, minimum=0),
-        torch_threads=_int(e.get("torch_threads"), "eval.torch_threads", fail, minimum=1, optional=True),
-    )
-
-    r = _section(merged.get("report"), "report", fail)
-    metrics = _metric_list(r.get("metrics", list(ReportSpec.metrics)), "report.metrics", fail)
-    published = _str(r.get("published"), "report.published", fail, optional=True)
-    if published is not None:
-        from niva.wosac import published as published_module
-
-        if published not in published_module.ABLATIONS:
-            fail("report.published", f"no published table {published!r}; known: {sorted(published_module.ABLATIONS)}")
-    published_keys = r.get("published_keys") or {}
-    if not isinstance(published_keys, dict) or any(k not in grid for k in published_keys):
-        fail("report.published_keys", f"expected a mapping from grid axes {list(grid)} to published keys")
-    plot_x = _str(r.get("plot_x", next(iter(grid))), "report.plot_x", fail)
-    if plot_x not in grid:
-        fail("report.plot_x", f"must be one of the grid axes {list(grid)}, got {plot_x!r}")
-    plot_series = _str(r.get("plot_series"), "report.plot_series", fail, optional=True)
-    if plot_series is not None and (plot_series not in grid or plot_series == plot_x):
-        fail("report.plot_series", f"must be a grid axis other than plot_x ({list(grid)}), got {plot_series!r}")
-    plot_metrics = _metric_list(r.get("plot_metrics", list(metrics)), "report.plot_metrics", fail)
-    report = ReportSpec(
-        metrics=metrics,
-        published=published,
-        published_keys={str(k): str(v) for k, v in published_keys.items()},
-        plot_x=plot_x,
-        plot_series=plot_series,
-        plot_metrics=plot_metrics,
-        caption=str(r.get("caption", "")),
-    )
+    _check_train(train, fail)
+    sections["report"] = _resolve_report(sections["report"], grid, fail)
     return AblationSpec(
         name=name,
         title=str(merged.get("title") or name),
         description=str(merged.get("description") or ""),
         grid=grid,
         seeds=seeds,
-        data=data,
-        train=train,
-        eval=evaluation,
-        report=report,
         profile=profile,
         source=source,
+        **sections,
     )
 
 

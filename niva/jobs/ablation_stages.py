@@ -2,16 +2,13 @@
 
 Why a separate module: the job framework (``niva.jobs.ablation``) must not know how each component is called,
 and the components must not know about ablations. Everything here is a call into the owning module
-(``niva.data.synth`` / ``niva.data.womd``, ``niva.model.train``, ``niva.sim.niva_policy`` + ``niva.sim.runner``,
-``niva.wosac.scoring`` + ``niva.wosac.aggregate``); nothing is re-implemented. A component that is not (yet) in
-the tree raises ``ComponentMissing`` naming the module and what the job needs from it - never a stand-in value.
+(``niva.jobs.prepare`` / ``niva.data.womd``, ``niva.model.train``, ``niva.sim.niva_policy`` +
+``niva.jobs.rollout_writer``, ``niva.wosac.scoring`` + ``niva.wosac.aggregate``); nothing is re-implemented.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import importlib
 import json
 import os
 import shutil
@@ -19,35 +16,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from niva.jobs.ablation import Cell, DataSet, TrainedModel
+from niva.devices import resolve_device
+from niva.jobs.ablation_budget import scale_budget
 from niva.jobs.ablation_spec import AblationSpec
-from niva.errors import NivaError
-
-
-class ComponentMissing(RuntimeError, NivaError):
-    """A project component the job calls is not in this tree (or lacks the function the job needs)."""
-
-
-def _require(module: str, attr: str | None = None, why: str = "") -> Any:
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name and module.startswith(exc.name) or exc.name == module:
-            raise ComponentMissing(f"{module} is not in this tree ({why})") from None
-        raise
-    if attr is None:
-        return mod
-    if not hasattr(mod, attr):
-        raise ComponentMissing(f"{module}.{attr} does not exist ({why})")
-    return getattr(mod, attr)
-
-
-def resolve_device(name: str) -> str:
-    if name != "auto":
-        return name
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
+from niva.jobs.ablation_types import Cell, DataSet, TrainedModel
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -61,16 +33,15 @@ def _split_paths(root: str | os.PathLike, split: str) -> list[str]:
 
 
 def generate_synthetic(spec: AblationSpec) -> dict[str, Any]:
-    """The synthetic generator's own writer, with one of its named profiles (every split, exactly as
+    """The synthetic set of one of the generator's named profiles (every split, exactly as
     ``niva synth --profile P`` makes it, so the folder stays shareable with ``make data``)."""
-    writer = _require("niva.data.synth.writer", None, "the synthetic WOMD-format generator")
-    profiles = writer.PROFILES
+    from niva.data.synth.writer import PROFILES
+    from niva.jobs import prepare
+
     d = spec.data
-    if d.synth_profile not in profiles:
-        raise ValueError(f"{spec.source}: data.synth_profile: {d.synth_profile!r} is not one of {sorted(profiles)}")
-    counts = {s: n for s, n in profiles[d.synth_profile].items() if s != "options"}
-    return writer.write_dataset(d.synth_dir, counts, seed=d.synth_seed, profile=d.synth_profile, workers=d.workers,
-                                progress=True)
+    if d.synth_profile not in PROFILES:
+        raise ValueError(f"{spec.source}: data.synth_profile: {d.synth_profile!r} is not one of {sorted(PROFILES)}")
+    return prepare.generate_synthetic(d.synth_dir, profile=d.synth_profile, seed=d.synth_seed, workers=d.workers)
 
 
 def default_cache_dir(spec: AblationSpec) -> Path:
@@ -114,10 +85,10 @@ def prepare_data(spec: AblationSpec) -> DataSet:
 
 # ------------------------------------------------------------------------------------------------ training
 def niva_config_for(spec: AblationSpec, cell: Cell):
-    """``NivaConfig.profile(train.profile)`` + ``train.config`` + the cell's train axes + budget + seed."""
-    NivaConfig = _require("niva.model.config", "NivaConfig", "the model config")
-    base = NivaConfig.profile(spec.train.profile)
-    names = {f.name for f in dataclasses.fields(base)}
+    """``NivaConfig.profile(train.profile)`` + ``train.config`` + the cell's train axes + budget + seed, with the
+    schedule of a data-ratio cell scaled as ``train.ratio_budget`` says (``niva.jobs.ablation_budget``)."""
+    from niva.model.config import ConfigError, NivaConfig
+
     overrides: dict[str, Any] = dict(spec.train.config)
     overrides.update({k: v for k, v in cell.values("train").items() if k != "data_ratio"})
     if spec.train.max_steps is not None:
@@ -127,11 +98,12 @@ def niva_config_for(spec: AblationSpec, cell: Cell):
     if spec.train.batch_size is not None:
         overrides["batch_size"] = spec.train.batch_size
     overrides["seed"] = cell.seed
-    unknown = sorted(set(overrides) - names)
-    if unknown:
-        raise ValueError(f"{spec.source}: train.config / grid: unknown NivaConfig field(s) {unknown}")
-    fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
-    return dataclasses.replace(base, **fixed)
+    try:
+        config = NivaConfig.from_overrides(spec.train.profile, overrides=overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{spec.source}: train.config / grid: {exc}") from None
+    ratio = float(cell.values("train").get("data_ratio", 1.0))
+    return scale_budget(config, ratio, spec.train.ratio_budget)
 
 
 def _is_out_of_memory(exc: BaseException) -> bool:
@@ -145,16 +117,18 @@ def train_model(spec: AblationSpec, cell: Cell, data: DataSet, out_dir: Path) ->
 
     Running out of memory is a result, not a crash: the cell is recorded as ``out_of_memory`` with the parameter
     count and (on GPU) the peak memory allocated up to the failure."""
-    train_fn = _require("niva.model.train", "train", "train(cfg, train_cache=..., out_dir=...) -> TrainResult")
+    from niva.model.train import train as train_fn
+
     if spec.train.launcher:
         return _train_with_launcher(spec, cell, data, out_dir)
     config = niva_config_for(spec, cell)
     data_ratio = float(cell.values("train").get("data_ratio", 1.0))
-    device = resolve_device(spec.train.device)
+    device = str(resolve_device(spec.train.device))
     try:
-        result = train_fn(config, train_cache=data.train_cache, out_dir=out_dir, data_ratio=data_ratio,
-                          seed=cell.seed, device=device, progress=False, eval_initial=False,
-                          tensorboard=spec.train.tensorboard)
+        # resume: a killed job's half-trained model continues from its last checkpoint (same inputs, same dir)
+        result = train_fn(config, train_cache=data.train_cache, val_cache=data.val_cache, out_dir=out_dir,
+                          data_ratio=data_ratio, seed=cell.seed, device=device, progress=False, eval_initial=False,
+                          tensorboard=spec.train.tensorboard, resume=True, early_stop=spec.train.plateau_rule())
     except Exception as exc:  # noqa: BLE001 - only out-of-memory is turned into a result
         if not _is_out_of_memory(exc):
             raise
@@ -241,14 +215,8 @@ def _current_threads() -> int:
 
 
 def pick_engine(engine: str) -> str:
-    """``auto``: the fast engine when it is in the tree, else the official one."""
-    if engine != "auto":
-        return engine
-    try:
-        importlib.import_module("niva.wosac.fast")
-        return "fast"
-    except ModuleNotFoundError:
-        return "official"
+    """``auto`` means the fast engine (a spec names ``official`` where the reference engine must score)."""
+    return "fast" if engine == "auto" else engine
 
 
 def evaluate_model(spec: AblationSpec, cell: Cell, data: DataSet, model: TrainedModel | None, work_dir: Path,
@@ -259,14 +227,16 @@ def evaluate_model(spec: AblationSpec, cell: Cell, data: DataSet, model: Trained
     ``executor`` (:mod:`niva.executor`; None: this process / the spec's local workers): where the rollouts and the
     scoring run. The figures are the same bit for bit; under a distributed executor the process CPU time of this
     process says nothing about the rollouts, so ``cpu_ms_per_scenario`` is None there."""
-    from niva.sim.runner import read_timing, run_rollouts
-    from niva.wosac.aggregate import bucket_values, dataset_means
+    from niva.jobs.rollout_writer import run_rollouts
+    from niva.wosac.aggregate import bucket_values, dataset_means, scenario_buckets
     from niva.wosac.config import load_metrics_config
+    from niva.wosac.rollout_folder import read_timing
     from niva.wosac.scoring import score_dataset
 
-    device = resolve_device(spec.eval.device)
+    device = str(resolve_device(spec.eval.device))
     if policy == "niva":
-        _require("niva.sim.niva_policy", "NivaPolicy", "the NIVA policy: get_policy('niva', checkpoint=..., n_map=...)")
+        import niva.sim.niva_policy  # noqa: F401 - imported here, not inside the timed CPU window below
+
         policy_kwargs = {"checkpoint": model.checkpoint, "device": device, **cell.values("eval")}
     else:
         policy_kwargs = {}
@@ -306,8 +276,12 @@ def evaluate_model(spec: AblationSpec, cell: Cell, data: DataSet, model: Trained
         raise RuntimeError(f"cell {cell.key}: {len(timing)} scenarios rolled out but {len(scored.records)} scored")
     config = load_metrics_config(spec.eval.metric_config)
     out: dict[str, Any] = {k: float(v) for k, v in bucket_values(config, dataset_means(scored.records)).items()}
+    # per scenario too: the table's intervals and paired differences resample scenarios (niva.jobs.ablation_stats)
+    out["per_scenario"] = {sid: {**values, "ms_per_scenario": float(timing[sid]["ms"]) if sid in timing else None}
+                           for sid, values in scenario_buckets(config, scored.records).items()}
     out.update(ms_per_scenario=sum(ms) / len(ms), cpu_ms_per_scenario=cpu_ms,
-               num_val_scenarios=len(scored.records), rollouts=spec.eval.rollouts, engine=scored.engine, metric_config=str(spec.eval.metric_config),
+               num_val_scenarios=len(scored.records), rollouts=spec.eval.rollouts, engine=scored.engine,
+               metric_config=str(spec.eval.metric_config),
                score_wall_s=scored.wall_seconds, eval_device=device, rollout_batch_size=spec.eval.batch_size,
                torch_threads=_current_threads())
     return out
@@ -379,28 +353,16 @@ class RealStages:
             return train_in_fresh_process(spec, cell, data, out_dir)
         return _train_with_threads(spec, cell, data, out_dir)
 
+    def probe_memory(self, spec: AblationSpec, cell: Cell, data: DataSet, out_dir: Path) -> dict:
+        """The training memory of the cell's model on fixed batches (``niva.jobs.ablation_memory``)."""
+        from niva.jobs.ablation_memory import probe_train_memory
+
+        return probe_train_memory(niva_config_for(spec, cell), data.train_cache, out_dir=out_dir,
+                                  data_ratio=float(cell.values("train").get("data_ratio", 1.0)),
+                                  steps=spec.train.memory_probe_steps)
+
     def evaluate(self, spec: AblationSpec, cell: Cell, data: DataSet, model: TrainedModel, work_dir: Path,
-                 *, force: bool = False) -> dict:
-        from niva.jobs.ablation import cell_fingerprint
-
+                 *, fingerprint: str, force: bool = False) -> dict:
         with torch_threads(spec.eval.torch_threads):
-            return evaluate_model(spec, cell, data, model, work_dir, fingerprint=cell_fingerprint(spec, cell),
-                                  force=force, executor=self.executor)
-
-
-def missing_components() -> list[str]:
-    """What the real pipeline still lacks in this tree (for test skip reasons and the report)."""
-    needs = [
-        ("niva.data.synth.writer", "write_dataset"),
-        ("niva.model.train", "train"),
-        ("niva.sim.niva_policy", "NivaPolicy"),
-        ("niva.sim.runner", "run_rollouts"),
-        ("niva.wosac.scoring", "score_dataset"),
-    ]
-    out = []
-    for module, attr in needs:
-        try:
-            _require(module, attr)
-        except ComponentMissing as exc:
-            out.append(str(exc))
-    return out
+            return evaluate_model(spec, cell, data, model, work_dir, fingerprint=fingerprint, force=force,
+                                  executor=self.executor)

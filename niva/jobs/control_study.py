@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from niva.devices import resolve_device
 from niva.errors import NivaError
 
 DEFAULT_OUT = Path("reports/control")
@@ -164,9 +165,9 @@ def _iter_split(data: str, split: str, skip_corrupt: bool, with_protos: bool, li
 
 
 def _bar(total, desc, enabled):
-    from tqdm import tqdm
+    from niva.progress import progress_bar
 
-    return tqdm(total=total, desc=f"control-study: {desc}", unit="scenario", disable=not enabled, leave=False)
+    return progress_bar(total=total, desc=f"control-study: {desc}", unit="scenario", disable=not enabled, leave=False)
 
 
 # ================================================================================================ the job
@@ -181,6 +182,7 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
     """Run (or resume) the study; returns the ``control.json`` document. ``model``: a loaded NIVA (tests);
     default: ``settings.checkpoint`` or the default checkpoint (checked against the data, trained if missing)."""
 
+    from niva.model.checkpoint import load_checkpoint
     from niva.sim.control_measures import (
         classifier_check,
         fit_controls,
@@ -200,7 +202,7 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
         simulate,
         sweep_measures,
     )
-    from niva.sim.niva_policy import NivaOracleLatentsPolicy, NivaPolicy, load_model
+    from niva.sim.niva_policy import NivaOracleLatentsPolicy, NivaPolicy
     from niva.wosac import control_metrics as cm
 
     t_start = time.perf_counter()
@@ -209,10 +211,10 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
     checkpoint = settings.checkpoint
     if model is None:
         if checkpoint is None:
-            from niva.sim.niva_policy import ensure_default_checkpoint
+            from niva.jobs.prepare import ensure_default_checkpoint
 
             checkpoint = str(ensure_default_checkpoint(progress=settings.progress, data_dir=settings.data))
-        model, _ = load_model(checkpoint, settings.device)
+        model, _ = load_checkpoint(checkpoint, resolve_device(settings.device))
     model = model.eval()
     cfg = model.cfg
     K = cfg.num_intentions
@@ -378,7 +380,8 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
                 ro = simulate(StyleSweepPolicy(chosen, direction, s, **policy_kwargs()), scen, settings.rollouts,
                               settings.seed, settings.batch_size, bar)
                 bar.close()
-                res = {k: np.full((len(val), settings.rollouts), np.nan) for k in ("free_speed", "headway", "mean_speed")}
+                res = {k: np.full((len(val), settings.rollouts), np.nan)
+                       for k in ("free_speed", "headway", "mean_speed")}
                 for a, r in zip(scen, ro):
                     rows = rows_of[a.scenario_id]
                     m = sweep_measures(a, r, val.track_index[rows])
@@ -434,6 +437,10 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
     doc["seconds"] = {k: round(v, 1) for k, v in timings.items()}
     write_outputs(out, doc)
     return doc
+
+
+def _purity(value: float | None) -> str:
+    return "-" if value is None else format(value, ".2f")
 
 
 def _nanmean_rows(x: np.ndarray) -> np.ndarray:
@@ -520,7 +527,7 @@ def _forced_rates(forced_rows: dict[int, list[dict]], unforced_rows: list[dict],
     out: dict[str, Any] = {"tolerance": 0.02, "by_k": {}}
     for field in ("simulated_collision_rate", "simulated_offroad_rate"):
         diffs, groups = [], []
-        for k, rows in sorted(forced_rows.items()):
+        for _, rows in sorted(forced_rows.items()):
             for r in rows:
                 if r["scenario_id"] in by_id:
                     diffs.append(float(r[field]) - float(by_id[r["scenario_id"]][field]))
@@ -645,7 +652,7 @@ def table_markdown(doc: dict) -> str:
         lines.append("Learned intention -> manoeuvre (majority on training; "
                      f"{fit.get('mapping_source', '')}): " + ", ".join(
                          f"k={k}: {m} ({fit['mapping_counts'].get(str(k), 0)} agents, purity "
-                         f"{'-' if fit['mapping_purity'].get(str(k)) is None else format(fit['mapping_purity'][str(k)], '.2f')})"
+                         f"{_purity(fit['mapping_purity'].get(str(k)))})"
                          for k, m in enumerate(fit["mapping"])))
         lines.append("")
     c = doc.get("classifier_check")

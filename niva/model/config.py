@@ -10,18 +10,19 @@ profile ``make train`` uses; ``from_yaml`` / ``to_yaml`` round-trip the files in
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
-from niva.errors import NivaError
 
+from niva.errors import NivaError
 
 # The sampling defaults a checkpoint carries: read at sampling time only, so they never change the trained function
 # (a resume may change them; the config fingerprint leaves them out).
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
-                             "sample_road_guard"})
+                             "sample_road_guard", "sample_rest_speed"})
 
 
 
@@ -102,8 +103,18 @@ class NivaConfig:
     # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further off the road than it is
     # (niva.sim.road_guard). A rule, not learned: measured as a lever; False = the learned model alone.
     sample_road_guard: bool = False
+    # [choice beyond the paper] a pedestrian whose expected step is slower than this (m/s) stands still instead of
+    # taking the noisy sample (niva.sim.sampler.Sampler._hold_at_rest). A rule: measured as a lever; 0 = off.
+    sample_rest_speed: float = 0.0
 
     # ---------------------------------------------------------------- training (variational EM)
+    # [choice beyond the paper] against posterior collapse of the style: KL(q(b) || N(0, I)) below this many nats per
+    # agent costs nothing (free bits); 0 = the paper's plain KL.
+    style_free_bits: float = 0.0
+    # [choice beyond the paper] against dead intentions (a hard E-step can give every agent to one code): every this
+    # many steps, a code the E-step gave fewer than 1/(4K) of the agents since the last check restarts as a perturbed
+    # copy of the most used one (k-means style splitting, Niva.reset_dead_intentions); 0 = off (the paper).
+    intention_reset_every: int = 0
     estep_use_prior: bool = False  # [choice] q(z) = softmax(loglik) as the spec; True adds log pi.
     open_loop_nll_weight: float = 0.0  # [choice] extra weight on the open-loop prior NLL (spec: 0).
     batch_size: int = 12  # scenarios per optimiser step, over all processes (paper: 12 on 4 GPUs).
@@ -141,7 +152,8 @@ class NivaConfig:
         if self.sample_noise not in ("fixed", "fresh"):
             raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
         if self.intention_prior not in ("global", "conditional"):
-            raise ConfigError(f"intention_prior must be 'global' (paper) or 'conditional', got {self.intention_prior!r}")
+            raise ConfigError(f"intention_prior must be 'global' (paper) or 'conditional', "
+                              f"got {self.intention_prior!r}")
 
     # -------------------------------------------------------------------------------------------- helpers
     @property
@@ -156,33 +168,39 @@ class NivaConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in dataclasses.fields(self)}
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+                for f in dataclasses.fields(self)}
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "NivaConfig":
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(names))
-        if unknown:
-            raise ConfigError(f"unknown NivaConfig field(s): {', '.join(unknown)}")
-        fixed = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
-        return cls(**fixed)
+        return cls(**_field_values(values))
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "NivaConfig":
         """Read a YAML file of field overrides (a top-level ``model:`` / ``train:`` split is also accepted)."""
-        data = yaml.safe_load(Path(path).read_text()) or {}
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping of NivaConfig fields, got {type(data).__name__}")
-        flat: dict[str, Any] = {}
-        for key, value in data.items():
-            if key in ("model", "train") and isinstance(value, dict):
-                flat.update(value)
-            else:
-                flat[key] = value
+        return cls._from_file(path, _yaml_fields(path))
+
+    @classmethod
+    def _from_file(cls, path: str | Path, fields: dict[str, Any]) -> "NivaConfig":
         try:
-            return cls.from_dict(flat)
+            return cls.from_dict(fields)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{path}: {exc}") from None
+
+    @classmethod
+    def from_overrides(cls, profile: str = "paper", config_file: str | Path | None = None,
+                       overrides: Mapping[str, Any] | None = None) -> "NivaConfig":
+        """The one way a job builds its config: the named profile, then every field the YAML ``config_file`` names
+        (even one equal to a paper default: the file wins over the profile), then ``overrides`` (command-line
+        flags, an ablation cell's axes). Unknown fields and impossible values raise :class:`ConfigError`."""
+        cfg = cls.profile(profile)
+        if config_file is not None:
+            named = _yaml_fields(config_file)
+            from_file = cls._from_file(config_file, named)  # names the file in its errors
+            cfg = cfg.replace(**{k: getattr(from_file, k) for k in named})
+        if overrides:
+            cfg = cfg.replace(**_field_values(overrides))
+        return cfg
 
     def to_yaml(self, path: str | Path | None = None) -> str:
         text = yaml.safe_dump(self.to_dict(), sort_keys=False)
@@ -202,10 +220,33 @@ class NivaConfig:
         raise ConfigError(f"unknown profile {name!r}; choose paper, cpu or tiny")
 
 
+def _field_values(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` checked against the field names, YAML lists made the tuples the dataclass holds."""
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(NivaConfig)})
+    if unknown:
+        raise ConfigError(f"unknown NivaConfig field(s): {', '.join(unknown)}")
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
+
+
+def _yaml_fields(path: str | Path) -> dict[str, Any]:
+    """The fields a YAML config file names, a top-level ``model:`` / ``train:`` split flattened."""
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of NivaConfig fields, got {type(data).__name__}")
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in ("model", "train") and isinstance(value, dict):
+            flat.update(value)
+        else:
+            flat[key] = value
+    return flat
+
+
 # The CPU profile (`make train`, the shipped models/niva_cpu.pt): a narrower model trained for about an hour on 2
 # cores, with the levers that made it a simulator on the synthetic benchmark (README "NIVA as a simulator"): the
 # kinematic action space, the conditional intention prior, leader and lane features, closed-loop fine-tuning, fresh
-# sampling noise and the 2 m safety gap at sampling time. `paper` keeps the paper's choices.
+# sampling noise, the 2 m safety gap, the road-keeping rule and the pedestrian rest rule at sampling time. `paper`
+# keeps the paper's choices.
 CPU_PROFILE: dict[str, Any] = dict(
     action_space="kinematic",
     intention_prior="conditional",
@@ -214,6 +255,7 @@ CPU_PROFILE: dict[str, Any] = dict(
     sample_noise="fresh",
     sample_safety_gap=2.0,
     sample_road_guard=True,
+    sample_rest_speed=0.3,
     finetune_steps=300,
     finetune_candidates=8,
     finetune_lr=2e-4,

@@ -66,8 +66,8 @@ class LinearGaussianEmission(nn.Module):
     # ------------------------------------------------------------------------------------------- posterior
     def posterior(self, mu: torch.Tensor, var: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``p(s | o) = N(m, P)``: ``(m [..., S], P [..., S, S])`` by the Woodbury identity with the O x O Cholesky
-        of ``Sigma_o``: ``m = mu + K (o - A mu - c)``, ``P = diag(var) - K A diag(var)``, ``K = diag(var) A^T Sigma_o^-1``
-        (applied with ``cholesky_solve``)."""
+        of ``Sigma_o``: ``m = mu + K (o - A mu - c)``, ``P = diag(var) - K A diag(var)``,
+        ``K = diag(var) A^T Sigma_o^-1`` (applied with ``cholesky_solve``)."""
         mu, var = _hp(mu), _hp(var)
         o = o.to(mu.dtype)
         W = self.A.weight.to(mu.dtype)
@@ -80,7 +80,8 @@ class LinearGaussianEmission(nn.Module):
         P = torch.diag_embed(var) - VAt @ X
         return m, 0.5 * (P + P.transpose(-1, -2))
 
-    def posterior_precision_form(self, mu: torch.Tensor, var: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def posterior_precision_form(self, mu: torch.Tensor, var: torch.Tensor,
+                                 o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The spec's form: ``Lambda = diag(1/var) + A^T A / eps^2 = U U^T``, ``m = Lambda^-1 [A^T (o-c) / eps^2 +
         mu / var]`` and ``P = Lambda^-1``, both by ``cholesky_solve`` (an S x S factorisation; float64 inside)."""
         W = self.A.weight.double()

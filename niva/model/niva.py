@@ -3,7 +3,7 @@
 Note for the sampler (issue 6) - the public API, shapes with B scenes (or scene x rollout), N agents, T steps,
 D = ``cfg.d_model`` (also the latent width S), O = 4 (action dim), K intentions, Sb = ``cfg.style_dim``::
 
-    model = Niva(cfg)                                   # or niva.model.train.load_checkpoint(path) -> (model, cfg)
+    model = Niva(cfg)                                   # or niva.model.checkpoint.load_checkpoint(path)
     batch = collate([scene_features(arr, cfg)]).repeat(32)      # niva.data.features; B*R rows, scene-major
     ctx   = model.encode_context(batch)                 # map + signal tokens, once per batch (SceneContext)
     # styles / intentions: b [B,N,Sb] (e.g. torch.randn), z [B,N] long (e.g. model.sample_intention(...))
@@ -14,13 +14,16 @@ D = ``cfg.d_model`` (also the latent width S), O = 4 (action dim), K intentions,
     action = model.decode_action(o, batch.agent_type, prev_dx)   # m / rad in the agent frame (kinematic: + last dx)
     pose = actions_to_world(prev_pose, action)          # niva.model.actions: THE action<->world transform
     pred, cache = model.step(cache, pose, valid)        # one new token per agent, KV cache; -> next prediction
+    cache = model.with_context(cache, new_ctx)          # new signal states from some step on (a new SceneContext:
+                                                        # contexts and caches are never written in place)
     # posterior update when an observation is given: model.emission.posterior(pred.mu, pred.var, o) -> (m, P)
     # emission.marginal(mu, var) -> (mean [..,4], chol [..,4,4]); emission.log_prob(o, mu, var)
 
     model.predict(batch, z, b, n_map=, n_agent=)        # the same predictions for EVERY step, re-encoding the
                                                         # whole past (teacher forced); pred.mu[:, :, t] predicts t+1
     model.infer_style(batch) -> (mean [B,N,Sb], log_var [B,N,Sb])   # q(b) from the whole trajectory at t = T_h
-    model.infer_intention(batch) -> probs [B,N,K]                    # the E-step q(z) (open-loop marginal lik.)
+    model.infer_intention(batch) -> probs [B,N,K]                    # the E-step q(z) (open-loop marginal lik.,
+                                                                     # estep_intention: also the loss's)
     model.intention_prior() -> log pi [K];  model.loss(batch) -> (loss, logs)   # training objective (section 6)
 
 ``step`` takes the *world* pose (x, y, z, heading, translated by ``batch.origin``) of every agent at the new step
@@ -40,6 +43,8 @@ All attention is over *gathered* neighbours [P, k, D]: memory is linear in agent
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import torch
@@ -47,13 +52,36 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from niva.data.features import (AGENT_FEATURE_DIM, CONTEXT_FEATURE_DIM, LANE_FEATURE_DIM, NUM_MAP_TOKEN_TYPES,
-                                NivaBatch, agent_token_features, context_features, lane_features, lane_mask)
-from niva.model.actions import (is_kinematic, kinematic_action, kinematic_observation, max_curvature, recovery_actions,
-                                world_to_actions, wrap_angle)
+from niva.data.features import (
+    AGENT_FEATURE_DIM,
+    CONTEXT_FEATURE_DIM,
+    LANE_FEATURE_DIM,
+    NUM_MAP_TOKEN_TYPES,
+    NivaBatch,
+    agent_token_features,
+    context_features,
+    lane_features,
+    lane_mask,
+)
+from niva.model.actions import (
+    is_kinematic,
+    kinematic_action,
+    kinematic_observation,
+    max_curvature,
+    recovery_actions,
+    world_to_actions,
+    wrap_angle,
+)
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
-from niva.model.neighbours import MapCandidates, build_candidates, nearest_with_candidates
+from niva.model.neighbours import (
+    MapCandidates,
+    build_candidates,
+    nearest_agents,
+    nearest_map_tokens,
+    nearest_with_candidates,
+    padding_distance,
+)
 
 # ================================================================================================ building blocks
 
@@ -98,7 +126,8 @@ class RelativeEncoding(nn.Module):
         g = torch.Generator().manual_seed(1234)
         self.register_buffer("freqs", torch.randn(4, cfg.fourier_features, generator=g) * cfg.fourier_sigma)
         self.register_buffer(
-            "scale", torch.tensor([1.0 / cfg.rel_distance_scale, 1.0 / math.pi, 1.0 / math.pi, 1.0 / cfg.rel_time_scale])
+            "scale",
+            torch.tensor([1.0 / cfg.rel_distance_scale, 1.0 / math.pi, 1.0 / math.pi, 1.0 / cfg.rel_time_scale])
         )
         self.mlp = MLP(8 * cfg.fourier_features, cfg.d_model, cfg.d_model)
 
@@ -258,7 +287,8 @@ class IntentionPrior(nn.Module):
     """``p(z | O_<=Th, M)`` [choice beyond the paper, ``intention_prior="conditional"``]: the agent's token at its
     last observed step attends to its ``n_map`` nearest map/signal tokens, then an MLP gives K logits. Why: with
     the paper's global ``pi`` an agent on a straight road draws "turn left" as often as one at a junction, and the
-    sampled intention then steers it off the road. The output layer starts at zero (a uniform prior)."""
+    sampled intention then steers it off the road. The output layer starts at zero (a uniform prior;
+    ``Niva.initialize_weights``)."""
 
     def __init__(self, cfg: NivaConfig):
         super().__init__()
@@ -270,10 +300,6 @@ class IntentionPrior(nn.Module):
         self.ln_out = nn.LayerNorm(d)
         self.mlp = MLP(d, int(cfg.mlp_ratio * d), cfg.num_intentions)
 
-    def zero_init(self) -> None:
-        nn.init.zeros_(self.mlp.fc2.weight)
-        nn.init.zeros_(self.mlp.fc2.bias)
-
     def forward(self, token, table, idx, rel, mask):
         """``token`` [B,N,D]; map key table [B,R,D] with indices [B,N,1,k], rel [B,N,1,k,D], mask -> logits [B,N,K]."""
         keys = gather_rows(self.kv(table), idx)[:, :, 0]
@@ -283,7 +309,9 @@ class IntentionPrior(nn.Module):
 
 class AdaptiveNormBlock(nn.Module):
     """Closed-loop block (spec section 4), DiT adaLN-Zero: scale/shift/gate from style (+ intention), zero-initialised
-    so the block starts as the identity. Map+signal cross-attention, agent-to-agent attention, feed-forward."""
+    (``Niva.initialize_weights``) so the block starts as the identity. Map+signal cross-attention, agent-to-agent
+    attention, feed-forward. DiT's ``scale, shift, gate`` are the spec's ``alpha, beta, delta``; ``q1``, ``q4`` are
+    the spec's modulated queries."""
 
     def __init__(self, cfg: NivaConfig):
         super().__init__()
@@ -297,8 +325,6 @@ class AdaptiveNormBlock(nn.Module):
         self.agent_attn = RelativeAttention(d, cfg.n_heads, cfg.dropout)
         self.mlp = MLP(d, int(cfg.mlp_ratio * d), d, cfg.dropout)
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(d, 9 * d))
-        nn.init.zeros_(self.modulation[1].weight)
-        nn.init.zeros_(self.modulation[1].bias)
 
     def project_map(self, map_table: torch.Tensor) -> torch.Tensor:
         """Map/signal key table [B,R,D] -> its normalised key tokens [B,R,D] (constant over a rollout: the cached
@@ -311,14 +337,15 @@ class AdaptiveNormBlock(nn.Module):
         [B,N,S,k] into them (keys are normalised per table row, then gathered), rel [B,N,S,k,D].
         ``map_proj``: ``project_map(map_table)`` when already computed (then ``map_table`` is not read), with
         ``map_row`` [B] its row for each query row (None: the same row)."""
-        a1, b1, g1, a2, b2, g2, a3, b3, g3 = self.modulation(cond).chunk(9, dim=-1)
-        q1 = modulate(self.ln_map(mu), b1, a1)
+        (scale_map, shift_map, gate_map, scale_agent, shift_agent, gate_agent,
+         scale_mlp, shift_mlp, gate_mlp) = self.modulation(cond).chunk(9, dim=-1)
+        q1 = modulate(self.ln_map(mu), shift_map, scale_map)
         map_keys = gather_rows(self.project_map(map_table) if map_proj is None else map_proj, map_idx, map_row)
-        mu = mu + g1 * self.map_attn(q1, map_keys, map_rel, map_mask)
-        q4 = modulate(self.ln_agent(mu), b2, a2)
+        mu = mu + gate_map * self.map_attn(q1, map_keys, map_rel, map_mask)
+        q4 = modulate(self.ln_agent(mu), shift_agent, scale_agent)
         agent_keys = gather_rows(self.kv_agent(agent_table), agent_idx)
-        mu = mu + g2 * self.agent_attn(q4, agent_keys, agent_rel, agent_mask)
-        return mu + g3 * self.mlp(modulate(self.ln_mlp(mu), b3, a3))
+        mu = mu + gate_agent * self.agent_attn(q4, agent_keys, agent_rel, agent_mask)
+        return mu + gate_mlp * self.mlp(modulate(self.ln_mlp(mu), shift_mlp, scale_mlp))
 
 
 # ================================================================================================ outputs / state
@@ -335,9 +362,10 @@ class Prediction:
     var_hat: torch.Tensor
 
 
-@dataclass
+@dataclass(frozen=True)
 class SceneContext:
-    """Static per-batch inputs, encoded once and shared by all steps (and rollouts when the batch is repeated)."""
+    """Static per-batch inputs, encoded once and shared by all steps (and rollouts when the batch is repeated).
+    Never written in place: new signal states make a new context (``dataclasses.replace``, ``Niva.with_context``)."""
 
     map_emb: torch.Tensor  # [B, M, D]
     map_pose: torch.Tensor  # [B, M, 3]
@@ -352,7 +380,20 @@ class SceneContext:
     lanes: torch.Tensor | None = None  # [B, M] bool: lane-centre tokens (the lane features read them)
 
 
-@dataclass
+@dataclass(frozen=True)
+class MapKeyTables:
+    """A ``SceneContext``'s map+signal key table in the form the adaptive-norm blocks read it: the poses [B,R,3] and,
+    per block, the normalised key tokens [B,R,D]. Constant over a rollout, so ``init_cache`` computes it once
+    instead of every ``step`` (and ``with_context`` again for a new context). With ``repeats`` > 1 (consecutive
+    groups of that many identical context rows: the rollouts of a scene) the tables hold one row per group."""
+
+    pose: torch.Tensor
+    proj: list[torch.Tensor]
+    row: torch.Tensor | None = None  # [B] table row of each context row (rows repeat in groups); None: its own
+    repeats: int = 1
+
+
+@dataclass(frozen=True)
 class RolloutCache:
     """Key/value cache of the temporal attention (the normalised key tokens of the last W steps per agent per
     layer, and their poses/times) plus everything ``step`` needs. Treat as opaque."""
@@ -369,33 +410,8 @@ class RolloutCache:
     cond: torch.Tensor  # [B, N, D]
     n_map: int
     n_agent: int
-    map_tables: "MapKeyTables | None" = None  # ctx's map/signal key table, normalised once (see Niva.map_key_tables)
+    map_tables: MapKeyTables  # ctx's map/signal key table, normalised once (see Niva.map_key_tables)
     map_candidates: MapCandidates | None = None  # per-agent nearest-map-token lists (niva.model.neighbours)
-
-
-def _tensor_version(t: torch.Tensor) -> int | None:
-    """The in-place-modification counter of ``t`` (shared with its views); None where torch keeps none
-    (inference-mode tensors), which makes every use recompute."""
-    try:
-        return t._version
-    except RuntimeError:
-        return None
-
-
-@dataclass
-class MapKeyTables:
-    """A ``SceneContext``'s map+signal key table in the form the adaptive-norm blocks read it: the poses [B,R,3] and,
-    per block, the normalised key tokens [B,R,D]. Constant over a rollout, so ``init_cache`` computes it
-    once instead of every ``step``. ``sig_version``: ``ctx.sig_emb``'s in-place counter when it was computed - the
-    sampler overwrites signal rows in place when the harness hands over new states, and a changed counter makes
-    ``step`` recompute the tables (``Niva.current_map_tables``). With ``repeats`` > 1 (consecutive groups of that
-    many identical context rows: the rollouts of a scene) the tables hold one row per group."""
-
-    pose: torch.Tensor
-    proj: list[torch.Tensor]
-    sig_version: int | None
-    row: torch.Tensor | None = None  # [B] table row of each context row (rows repeat in groups); None: its own
-    repeats: int = 1
 
 
 # ================================================================================================ the model
@@ -425,8 +441,6 @@ class Niva(nn.Module):
         self.blocks = nn.ModuleList([AdaptiveNormBlock(cfg) for _ in range(cfg.n_blocks)])
         self.ln_out = nn.LayerNorm(d)
         self.head_dlogvar = nn.Linear(d, d)
-        nn.init.zeros_(self.head_dlogvar.weight)
-        nn.init.zeros_(self.head_dlogvar.bias)
         # recognition q(b): one bidirectional temporal-attention layer summarised at t = T_h
         self.recog_query = nn.Parameter(torch.zeros(d))
         self.recog_ln = nn.LayerNorm(d)
@@ -435,15 +449,23 @@ class Niva(nn.Module):
         self.recog_out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * cfg.style_dim))
         self.emission = LinearGaussianEmission(d, cfg.action_dim, cfg.emission_eps, cfg.emission_bias)
         self.register_buffer("action_scale", torch.tensor(cfg.action_scale, dtype=torch.float32), persistent=False)
+        # agents the E-step gave each intention since the last dead-code check (cfg.intention_reset_every)
+        self.register_buffer("intention_usage", torch.zeros(cfg.num_intentions), persistent=False)
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """DiT-style: the generic init (``_init_weights``) of every layer, then the layers that start at zero:
+        adaLN-Zero's modulation (each block starts as the identity), the variance correction ``head_dlogvar``, the
+        prior's action skip and the conditional intention prior's output layer (a uniform prior). The generic init
+        draws for those layers too, so the random stream - every other parameter - is as if none started at zero."""
         self.apply(self._init_weights)
-        for blk in self.blocks:  # adaLN-Zero after the generic init
-            nn.init.zeros_(blk.modulation[1].weight)
-            nn.init.zeros_(blk.modulation[1].bias)
-        nn.init.zeros_(self.head_dlogvar.weight)
-        nn.init.zeros_(self.head_dlogvar.bias)
-        nn.init.zeros_(self.action_skip.weight)
+        zero = [*(blk.modulation[1] for blk in self.blocks), self.head_dlogvar, self.action_skip]
         if self.intention_cond is not None:
-            self.intention_cond.zero_init()
+            zero.append(self.intention_cond.mlp.fc2)
+        for layer in zero:
+            nn.init.zeros_(layer.weight)
+            if layer.bias is not None:
+                nn.init.zeros_(layer.bias)
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
@@ -453,6 +475,32 @@ class Niva(nn.Module):
                 nn.init.zeros_(m.bias)
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=0.02 if m.embedding_dim > 16 else 1.0)
+
+    @torch.no_grad()
+    def reset_dead_intentions(self, generator: torch.Generator | None = None) -> list[int]:
+        """Restart every intention the E-step gave fewer than 1/(4K) of the agents since the last call as a
+        perturbed copy of the most used one (its codebook row, global logit and conditional-prior output row), so
+        the two split that code's agents between them; returns the restarted codes and clears the counts. Why: with
+        a hard E-step a code that loses every agent early never gets a gradient again (measured on the shipped
+        model: 92 % of the agents in one code, two codes never chosen)."""
+        usage = self.intention_usage.clone()
+        self.intention_usage.zero_()
+        total = float(usage.sum())
+        if total <= 0:
+            return []
+        K = self.cfg.num_intentions
+        dead = [k for k in range(K) if float(usage[k]) < total / (4 * K)]
+        src = int(usage.argmax())
+        w = self.intention.weight
+        scale = 0.3 * float(w[src].std()) + 1e-3
+        for k in dead:
+            w[k] = w[src] + torch.randn(w.shape[1], generator=generator).to(w) * scale
+            self.intention_logits[k] = self.intention_logits[src]
+            if self.intention_cond is not None:
+                fc2 = self.intention_cond.mlp.fc2
+                fc2.weight[k] = fc2.weight[src]
+                fc2.bias[k] = fc2.bias[src]
+        return dead
 
     # ------------------------------------------------------------------------------------------ small helpers
     def num_parameters(self) -> int:
@@ -466,7 +514,8 @@ class Niva(nn.Module):
         """``z ~ Cat(pi)`` of ``shape`` (long)."""
         probs = self.intention_prior().exp().detach().cpu()
         n = int(math.prod(shape))
-        return torch.multinomial(probs, n, replacement=True, generator=generator).reshape(shape).to(self.intention_logits.device)
+        z = torch.multinomial(probs, n, replacement=True, generator=generator)
+        return z.reshape(shape).to(self.intention_logits.device)
 
     def normalise_action(self, action: torch.Tensor) -> torch.Tensor:
         return action / self.action_scale
@@ -504,8 +553,8 @@ class Niva(nn.Module):
         if self.kinematic_space:
             if constrain:
                 return kinematic_action(phys, prev_dx, self.kinematic_mask(agent_type), max_curvature(agent_type))
-            return torch.cat([torch.where(self.kinematic_mask(agent_type), phys[..., 0] + prev_dx, phys[..., 0])[..., None],
-                              phys[..., 1:]], dim=-1)
+            dx = torch.where(self.kinematic_mask(agent_type), phys[..., 0] + prev_dx, phys[..., 0])
+            return torch.cat([dx[..., None], phys[..., 1:]], dim=-1)
         if constrain:
             return kinematic_action(phys, torch.zeros_like(phys[..., 0]), is_kinematic(agent_type),
                                     max_curvature(agent_type))
@@ -571,32 +620,23 @@ class Niva(nn.Module):
                                   lanes=(batch.map_pose, lane_mask(batch.map_type, batch.map_mask)))
 
     # ------------------------------------------------------------------------------------------ neighbours
-    def _map_neighbours(self, ctx: SceneContext, q_xy, q_step, k):
-        """Indices [B,N,S,k] of the nearest map tokens and valid signal tokens at each query's step, into the table
-        ``[map tokens (M), signal tokens (Ts*L)]``, and their mask. ``q_xy`` [B,N,S,2], ``q_step`` [S] long."""
-        B, N, S, _ = q_xy.shape
-        M = ctx.map_pose.shape[1]
-        Ts, L = ctx.sig_valid.shape[1], ctx.sig_valid.shape[2]
-        k = min(k, M + L)
-        step = q_step.clamp(0, Ts - 1)
-        idx_out, d_out = [], []
-        chunk = max(1, int(2**24 // max(1, B * N * (M + L))))  # bound the distance matrix to ~16 M entries
+    def _map_neighbours(self, ctx: SceneContext, q_xy, q_step, k, candidates: MapCandidates | None = None):
+        """Indices [B,N,S,k] of the nearest map tokens and valid signal tokens at each query's step (``q_xy``
+        [B,N,S,2], ``q_step`` [S] long), into the table ``[map tokens (M), signal tokens (Ts*L)]``, their mask and
+        the next candidate lists: the full search, or with ``candidates`` (one step, the cached sampler) the same
+        neighbours from fewer distances (``niva.model.neighbours``)."""
+        map_xy, map_far = ctx.map_pose[..., :2].float(), padding_distance(ctx.map_mask)
         with torch.no_grad():
-            map_far = self._map_far(ctx)[:, None, None, :]  # [B,1,1,M]: +inf on padded map tokens, 0 elsewhere
-            for s0 in range(0, S, chunk):
-                qs = q_xy[:, :, s0 : s0 + chunk]  # [B,N,c,2]
-                dm = torch.cdist(qs.reshape(B, -1, 2).float(), ctx.map_pose[..., :2].float()).reshape(B, N, -1, M)
-                dm = dm + map_far  # = masked_fill(~map_mask, inf); a broadcast masked_fill is ~50x slower on a CPU
-                ds = torch.cdist(qs.reshape(B, -1, 2).float(), ctx.sig_pose[..., :2].float()).reshape(B, N, -1, L)
-                sv = ctx.sig_valid[:, step[s0 : s0 + chunk]]  # [B,c,L]
-                ds = ds.masked_fill(~sv[:, None], float("inf"))
-                dist, idx = torch.cat([dm, ds], dim=-1).topk(k, dim=-1, largest=False)
-                sig = idx >= M
-                idx = torch.where(sig, M + step[s0 : s0 + chunk][None, None, :, None] * L + (idx - M), idx)
-                idx_out.append(idx)
-                d_out.append(dist)
-        idx = torch.cat(idx_out, dim=2)
-        return idx, torch.isfinite(torch.cat(d_out, dim=2))
+            if candidates is None:
+                idx, mask = nearest_map_tokens(map_xy, map_far, ctx.sig_pose[..., :2].float(), ctx.sig_valid,
+                                               q_xy.float(), q_step, k)
+                return idx, mask, None
+            Ts, L = ctx.sig_valid.shape[1], ctx.sig_valid.shape[2]
+            s = min(max(int(q_step[0]), 0), Ts - 1)
+            idx, mask, candidates = nearest_with_candidates(
+                map_xy, map_far, ctx.sig_pose[..., :2].float(), padding_distance(ctx.sig_valid[:, s]),
+                q_xy[:, :, 0].float(), ctx.map_pose.shape[1] + s * L, k, candidates)
+        return idx[:, :, None], mask[:, :, None], candidates
 
     def _map_table(self, ctx: SceneContext, every: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
         """The key table ``[map tokens (M), signal tokens (Ts*L)]``: embeddings [B,R,D] and poses [B,R,3] (of every
@@ -617,48 +657,24 @@ class Niva(nn.Module):
             raise ValueError(f"map_key_tables: {B} rows are not groups of repeats={repeats}")
         table, pose_table = self._map_table(ctx, repeats)
         row = None if repeats == 1 else torch.arange(B, device=table.device) // repeats
-        return MapKeyTables(pose_table, [blk.project_map(table) for blk in self.blocks], _tensor_version(ctx.sig_emb),
-                            row, repeats)
+        return MapKeyTables(pose_table, [blk.project_map(table) for blk in self.blocks], row, repeats)
 
-    def current_map_tables(self, cache: RolloutCache) -> MapKeyTables:
-        """``cache.map_tables``, recomputed if the context's signal embeddings were modified in place since."""
-        tables = cache.map_tables
-        version = _tensor_version(cache.ctx.sig_emb)
-        if tables is None or version is None or tables.sig_version != version:
-            tables = self.map_key_tables(cache.ctx, 1 if tables is None else tables.repeats)
-        return tables
-
-    def _map_far(self, ctx: SceneContext) -> torch.Tensor:
-        """[B,M]: 0 on real map tokens, +inf on padding (added to distances)."""
-        return torch.zeros(ctx.map_mask.shape, device=ctx.map_mask.device).masked_fill(~ctx.map_mask, float("inf"))
+    def with_context(self, cache: RolloutCache, ctx: SceneContext) -> RolloutCache:
+        """``cache`` continued on a new context ``ctx`` of the same rows (other signal states from some step on, as
+        the harness hands them over): its map key tables are rebuilt from ``ctx``."""
+        return replace(cache, ctx=ctx, map_tables=self.map_key_tables(ctx, cache.map_tables.repeats))
 
     def _map_candidates(self, ctx: SceneContext, q_xy: torch.Tensor, n_map: int) -> MapCandidates:
         """Candidate lists for the cached step's exact neighbour search, anchored at ``q_xy`` [B,N,2]."""
         with torch.no_grad():
-            return build_candidates(ctx.map_pose[..., :2].float(), self._map_far(ctx), q_xy.float(), n_map)
-
-    def _map_neighbours_step(self, ctx: SceneContext, q_xy, step: int, k, cand: MapCandidates):
-        """``_map_neighbours`` for one step (queries [B,N,1,2]) from candidate lists: the same neighbours
-        (``niva.model.neighbours``), fewer distances. -> (idx [B,N,1,k], mask, next candidates)."""
-        Ts, L = ctx.sig_valid.shape[1], ctx.sig_valid.shape[2]
-        s = min(max(step, 0), Ts - 1)
-        with torch.no_grad():
-            sig_far = torch.zeros(ctx.sig_valid.shape[::2], device=q_xy.device).masked_fill(
-                ~ctx.sig_valid[:, s], float("inf"))
-            idx, mask, cand = nearest_with_candidates(
-                ctx.map_pose[..., :2].float(), self._map_far(ctx), ctx.sig_pose[..., :2].float(), sig_far,
-                q_xy[:, :, 0].float(), ctx.map_pose.shape[1] + s * L, k, cand)
-        return idx[:, :, None], mask[:, :, None], cand
+            return build_candidates(ctx.map_pose[..., :2].float(), padding_distance(ctx.map_mask), q_xy.float(), n_map)
 
     def _map_keys(self, ctx: SceneContext, q_pose, q_time, q_step, n_map, tables: MapKeyTables | None = None,
                   candidates: MapCandidates | None = None):
         """Map/signal key table [B,R,D] (None when ``tables`` are given: the blocks then read ``tables.proj``),
         neighbour indices [B,N,S,k], relative encodings and mask for queries [B,N,S,3]; and the next candidate
         lists when ``candidates`` (one step, the cached sampler) are given."""
-        if candidates is None:
-            idx, mask = self._map_neighbours(ctx, q_pose[..., :2], q_step, n_map)
-        else:
-            idx, mask, candidates = self._map_neighbours_step(ctx, q_pose[..., :2], int(q_step[0]), n_map, candidates)
+        idx, mask, candidates = self._map_neighbours(ctx, q_pose[..., :2], q_step, n_map, candidates)
         if tables is None:
             table, pose_table, row = *self._map_table(ctx), None
         else:
@@ -677,17 +693,10 @@ class Niva(nn.Module):
             rel = self.rel_agent(mu_hat.new_zeros(B, N, S, 1, 3))
             return mu_hat.reshape(B, N * S, D), idx, rel, torch.zeros_like(idx, dtype=torch.bool)
         with torch.no_grad():
-            xy = q_pose[..., :2].float().transpose(1, 2)  # [B,S,N,2]
-            dist = torch.cdist(xy, xy)  # [B,S,N,N]
-            eye = torch.eye(N, dtype=torch.bool, device=xy.device)
-            bad = eye | ~q_valid.transpose(1, 2)[:, :, None, :]
-            dist = dist.masked_fill(bad, float("inf"))
-            dist, idx = dist.topk(k, dim=-1, largest=False)  # [B,S,N,k]
-            idx, dist = idx.transpose(1, 2), dist.transpose(1, 2)  # [B,N,S,k]
-            flat = idx * S + torch.arange(S, device=idx.device)[None, None, :, None]
+            flat, mask = nearest_agents(q_pose[..., :2].float(), q_valid, k)
         k_pose = gather_rows(q_pose.reshape(B, N * S, 3), flat)
         rel = self.rel_agent(relative_geometry(q_pose, q_time, k_pose, None))
-        return mu_hat.reshape(B, N * S, D), flat, rel, torch.isfinite(dist)
+        return mu_hat.reshape(B, N * S, D), flat, rel, mask
 
     # ------------------------------------------------------------------------------------------ temporal stack
     def _temporal_keys(self, pose3, valid, time):
@@ -757,7 +766,8 @@ class Niva(nn.Module):
 
     # ------------------------------------------------------------------------------------------ full pass
     def predict(self, batch: NivaBatch, z: torch.Tensor, b: torch.Tensor, n_map: int | None = None,
-                n_agent: int | None = None, ctx: SceneContext | None = None, open_loop_only: bool = False) -> Prediction:
+                n_agent: int | None = None, ctx: SceneContext | None = None,
+                open_loop_only: bool = False) -> Prediction:
         """Teacher-forced predictions at every step: ``Prediction`` fields [B,N,T,D], step t predicts t+1."""
         n_map = self.cfg.n_map if n_map is None else n_map
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
@@ -780,7 +790,8 @@ class Niva(nn.Module):
 
     # ------------------------------------------------------------------------------------------ incremental
     def init_cache(self, ctx: SceneContext, pose: torch.Tensor, valid: torch.Tensor, z: torch.Tensor, b: torch.Tensor,
-                   n_map: int | None = None, n_agent: int | None = None, repeats: int = 1) -> tuple[Prediction, RolloutCache]:
+                   n_map: int | None = None, n_agent: int | None = None,
+                   repeats: int = 1) -> tuple[Prediction, RolloutCache]:
         """Encode the history ``pose`` [B,N,Th,4] / ``valid`` [B,N,Th]; return the prediction of step Th (fields
         [B,N,D]) and the cache for ``step``. ``repeats``: the caller's promise that the rows come in consecutive
         groups of this many with the same history and context (the rollouts of one scene, which differ only in
@@ -849,11 +860,11 @@ class Niva(nn.Module):
             x = blk(x, keys_fn)
         mu_hat, lv_hat = self._prior_heads(x, self._current_action(seq_pose, seq_valid)[:, :, 1:])
         steps = torch.tensor([t], device=pose.device)
-        tables = self.current_map_tables(cache)
         mu, lv, candidates = self._closed_loop(cache.ctx, mu_hat, lv_hat, pose3, valid[:, :, None], time, steps,
-                                               cache.cond, cache.n_map, cache.n_agent, tables, cache.map_candidates)
+                                               cache.cond, cache.n_map, cache.n_agent, cache.map_tables,
+                                               cache.map_candidates)
         cache = replace(cache, layer_keys=new_keys, key_pose=key_pose, key_time=key_time, key_valid=key_valid,
-                        last_pose=pose, last_valid=valid, t=t, map_tables=tables, map_candidates=candidates)
+                        last_pose=pose, last_valid=valid, t=t, map_candidates=candidates)
         return Prediction(mu[:, :, 0], lv[:, :, 0].exp(), mu_hat[:, :, 0], lv_hat[:, :, 0].exp()), cache
 
     # ------------------------------------------------------------------------------------------ recognition
@@ -906,18 +917,33 @@ class Niva(nn.Module):
 
     @torch.no_grad()
     def infer_intention(self, batch: NivaBatch) -> torch.Tensor:
-        """The E-step ``q(z)`` [B,N,K] (dropout off)."""
+        """The E-step ``q(z)`` [B,N,K] of ``batch`` (dropout off)."""
+        with self._eval_mode():
+            tokens, actions, action_valid = self._batch_tokens(batch)
+            target, target_valid = self._targets(actions, action_valid, batch.agent_type)
+            return self.estep_intention(batch, tokens, target, target_valid)
+
+    @torch.no_grad()
+    def estep_intention(self, batch: NivaBatch, tokens: torch.Tensor, target: torch.Tensor,
+                        target_valid: torch.Tensor, log_prior: torch.Tensor | None = None) -> torch.Tensor:
+        """``q(z)`` [B,N,K] (spec section 6): the softmax over intentions of the open-loop log-likelihood of the
+        targets (dropout off), plus ``log p(z)`` with ``cfg.estep_use_prior`` (``log_prior`` [B,N,K] when the
+        caller has it, else computed here). One definition for training (``loss``) and inference."""
+        with self._eval_mode():
+            ll = self._open_loop_loglik(batch, tokens.detach(), target, target_valid)
+            if self.cfg.estep_use_prior:
+                ll = ll + (self.intention_log_prior(batch, tokens=tokens) if log_prior is None else log_prior.detach())
+        return torch.softmax(ll.float(), dim=-1)
+
+    @contextmanager
+    def _eval_mode(self) -> Iterator[None]:
+        """Dropout off inside, the caller's train/eval mode restored after."""
         was = self.training
         self.train(False)
         try:
-            tokens, actions, action_valid = self._batch_tokens(batch)
-            target, target_valid = self._targets(actions, action_valid, batch.agent_type)
-            ll = self._open_loop_loglik(batch, tokens, target, target_valid)
-            if self.cfg.estep_use_prior:
-                ll = ll + self.intention_log_prior(batch, tokens=tokens)
+            yield
         finally:
             self.train(was)
-        return torch.softmax(ll, dim=-1)
 
     def _prior_index(self, batch: NivaBatch) -> torch.Tensor:
         """[B,N]: the last valid step at or before the current index (else the first valid step): what the
@@ -987,18 +1013,8 @@ class Niva(nn.Module):
             rec, rec_valid = recovery_actions(batch.pose, batch.valid, target_pose, target_valid)
             target, tv = self._targets(rec, rec_valid, batch.agent_type, actions, action_valid)
         log_prior = self.intention_log_prior(batch, ctx, tokens)  # [B,N,K]
-        # E-step over z
-        with torch.no_grad():
-            was = self.training
-            self.train(False)
-            try:
-                ll = self._open_loop_loglik(batch, tokens.detach(), target, tv)
-            finally:
-                self.train(was)
-            if self.cfg.estep_use_prior:
-                ll = ll + log_prior.detach()
-            q_z = torch.softmax(ll.float(), dim=-1)
-            k_star = q_z.argmax(dim=-1)
+        q_z = self.estep_intention(batch, tokens, target, tv, log_prior)
+        k_star = q_z.argmax(dim=-1)
         # q(b), reparameterised
         m, lv = self.infer_style(batch, tokens)
         b = m + torch.randn_like(m) * (0.5 * lv).exp() if sample_style else m
@@ -1010,8 +1026,14 @@ class Niva(nn.Module):
         n_agents = agents.sum().clamp(min=1.0)
         nll_sum = -(lp * w).sum()
         kl_z = (kl_categorical(q_z, log_prior.float()) * agents).sum()
-        kl_b = (kl_diag_gaussian_std_normal(m.float(), lv.float()) * agents).sum()
-        loss = (nll_sum + kl_z + kl_b) / n_steps
+        kl_b_agent = kl_diag_gaussian_std_normal(m.float(), lv.float())
+        kl_b = (kl_b_agent * agents).sum()
+        free = self.cfg.style_free_bits
+        kl_b_cost = kl_b if free <= 0 else (kl_b_agent.clamp(min=free) * agents).sum()
+        if self.training and self.cfg.intention_reset_every > 0:
+            self.intention_usage += torch.bincount(k_star[agents.bool()], minlength=self.cfg.num_intentions).to(
+                self.intention_usage)
+        loss = (nll_sum + kl_z + kl_b_cost) / n_steps
         lp_open = None
         if self.cfg.open_loop_nll_weight > 0:
             lp_open = self.emission.log_prob(target, pred.mu_hat, pred.var_hat)

@@ -20,11 +20,12 @@ from typing import Any
 import torch
 
 from niva.atomic import atomic_write_text, atomic_write_with
-from niva.model.config import SAMPLING_FIELDS, NivaConfig
 from niva.errors import NivaError
 from niva.model.checkpoint import read_state
+from niva.model.config import SAMPLING_FIELDS, NivaConfig
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "niva_cpu.pt"
+DEFAULT_CPU_CHECKPOINT = Path("checkpoints/niva_cpu/last.pt")  # where `niva train --profile cpu` leaves its last step
 # Fields that change how a run is executed or logged, never the trained function.
 RUN_ONLY_FIELDS = frozenset({"checkpoint_every", "eval_every", "eval_scenarios", "log_every", "num_workers",
                              "n_map", "n_agent"}) | SAMPLING_FIELDS
@@ -33,6 +34,12 @@ RETRAIN = "retrain it with `make train` (about {minutes} min on 2 cores) or pass
 
 class CheckpointMismatch(ValueError, NivaError):
     """A checkpoint that does not fit the data or the code it is used with."""
+
+
+def default_checkpoint() -> Path:
+    """The default NIVA checkpoint: the shipped ``models/niva_cpu.pt`` (what `make train` reproduces) when the
+    checkout has it, else where `niva train --profile cpu` leaves its final checkpoint."""
+    return SHIPPED_CHECKPOINT if SHIPPED_CHECKPOINT.is_file() else DEFAULT_CPU_CHECKPOINT
 
 
 def _sha(obj: Any) -> str:

@@ -3,6 +3,9 @@
 ``train(cfg, train_cache=..., val_cache=..., out_dir=...)`` is the Python entry point (``niva train`` and the
 ablation jobs call it). Per step: ``loss, logs = model(batch)`` (E-step for z, reparameterised b, emission NLL +
 KL_z + KL_b), backward, gradient clipping, AdamW (weight decay on linear-layer weights only), LR warm-up + cosine.
+``train`` reads as the loop itself; each step it names (process set-up, data and schedule, resume, one optimiser
+step, validation, checkpoint) is a function above it. The data it trains on is made by the jobs
+(``niva.jobs.prepare``); a trained model is loaded with ``niva.model.checkpoint.load_checkpoint``.
 
 Resumability: the data order is a pure function of (seed, epoch) - ``DistributedSampler`` permutations, the
 ``data_ratio`` subset fixed by seed - and a checkpoint holds model, optimiser, scheduler, every RNG state and the
@@ -13,6 +16,7 @@ written atomically (temp file + rename) by rank 0 only.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import random
@@ -20,7 +24,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable
 
 import numpy as np
 import torch
@@ -29,12 +33,17 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from niva.atomic import atomic_write_text, atomic_write_with
 from niva.data.features import FeatureDataset, NivaBatch, collate
-from niva.model.checkpoint import CheckpointError, read_state
+from niva.memory import PeakMemory
+from niva.model.checkpoint import read_state
 from niva.model.config import SAMPLING_FIELDS, ConfigError, NivaConfig
+from niva.model.early_stop import PlateauRule, pretrain_end
 from niva.model.finetune import finetune_loss
 from niva.model.niva import Niva
+from niva.model.provenance import config_fingerprint, machine
+from niva.progress import progress_bar
 
-DEFAULT_CPU_CHECKPOINT = Path("checkpoints/niva_cpu/last.pt")
+log = logging.getLogger(__name__)
+
 # Fields a resumed run may change (e.g. train longer); anything else must match the checkpoint.
 RESUMABLE_CHANGES = frozenset({"max_steps", "epochs", "eval_every", "checkpoint_every", "log_every", "eval_scenarios",
                                "num_workers", "finetune_steps"}) | SAMPLING_FIELDS
@@ -53,6 +62,19 @@ class TrainResult:
     val_initial: dict[str, float] = field(default_factory=dict)
     val_final: dict[str, float] = field(default_factory=dict)
     out_dir: str = ""
+
+    def report(self) -> list[str]:
+        """What ``niva train`` prints at the end: the checkpoint, its size and cost, validation NLL before -> after."""
+        vi, vf = self.val_initial, self.val_final
+        lines = [f"checkpoint: {self.checkpoint_path}",
+                 f"parameters: {self.num_parameters:,}   steps: {self.steps}   wall: {self.wall_s:.1f} s   "
+                 f"throughput: {self.scenarios_per_s:.2f} scenarios/s   peak memory/batch: "
+                 f"{self.peak_memory_bytes / 2**20:.1f} MiB ({self.peak_memory_kind})"]
+        if vi and vf:
+            lines.append(f"validation NLL (nats per agent-step): {vi['nll']:.3f} -> {vf['nll']:.3f}   "
+                         f"future steps: {vi['nll_future']:.3f} -> {vf['nll_future']:.3f}")
+        lines.append(json.dumps({"val_initial": vi, "val_final": vf}, indent=None))
+        return lines
 
 
 # ============================================================================================== small pieces
@@ -110,43 +132,6 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-class PeakMemory:
-    """Peak memory of one training step: ``torch.cuda.max_memory_allocated`` on GPU; on CPU the rise of the
-    process's peak RSS (VmHWM, reset through /proc/self/clear_refs) above the RSS before the step."""
-
-    def __init__(self, device: torch.device):
-        self.device = device
-        self.kind = "cuda_max_memory_allocated" if device.type == "cuda" else "cpu_peak_rss_delta"
-        self.peak = 0
-        self._base = 0
-
-    @staticmethod
-    def _status(key: str) -> int:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(key):
-                    return int(line.split()[1]) * 1024
-        return 0
-
-    def begin(self) -> None:
-        if self.device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats(self.device)
-            self._base = 0
-            return
-        try:
-            with open("/proc/self/clear_refs", "w") as f:
-                f.write("5")
-            self._base = self._status("VmRSS")
-        except OSError:
-            self.kind = "unavailable"
-
-    def end(self) -> None:
-        if self.device.type == "cuda":
-            self.peak = max(self.peak, int(torch.cuda.max_memory_allocated(self.device)))
-        elif self.kind != "unavailable":
-            self.peak = max(self.peak, self._status("VmHWM") - self._base)
-
-
 # ============================================================================================== checkpoints
 
 
@@ -164,20 +149,6 @@ def save_checkpoint(path: Path, model: Niva, optimizer, scheduler, step: int, ex
         },
         path,
     )
-
-
-def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> tuple[Niva, NivaConfig]:
-    """``(model in eval mode, config)`` from a checkpoint written by :func:`train`."""
-    path = Path(path)
-    state = read_state(path, map_location)
-    cfg = NivaConfig.from_dict(state["config"])
-    model = Niva(cfg)
-    missing, unexpected = model.load_state_dict(state["model"], strict=False)
-    # checkpoints from before the prior's action skip existed: a zero skip is exactly the old model
-    if unexpected or set(missing) - {"action_skip.weight"}:
-        raise CheckpointError(f"{path}: not a checkpoint of this NIVA (missing {missing}, unexpected {unexpected}); "
-                              "retrain it (`make train`)")
-    return model.to(map_location).eval(), cfg
 
 
 # ============================================================================================== evaluation
@@ -231,7 +202,20 @@ def _autocast(device: torch.device, amp: bool):
     return nullcontext()
 
 
-# ============================================================================================== the loop
+# ============================================================================================== the steps
+
+
+@dataclass(frozen=True)
+class _Process:
+    """This process's place in the run: its device and rank among ``world`` (1 without ``torchrun``)."""
+
+    device: torch.device
+    world: int
+    rank: int
+
+    @property
+    def is_main(self) -> bool:  # rank 0 evaluates, logs and writes every file
+        return self.rank == 0
 
 
 def _dist_info() -> tuple[int, int, int]:
@@ -241,6 +225,21 @@ def _dist_info() -> tuple[int, int, int]:
     return world, rank, local
 
 
+def _start_process(device: str | None, threads: int | None) -> _Process:
+    """Join the process group under ``torchrun``, pick the device, pin the CPU threads."""
+    world, rank, local_rank = _dist_info()
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if device is None:
+        device = f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        torch.set_num_threads(threads or 1)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    return _Process(dev, world, rank)
+
+
 def _open_dataset(source) -> Any:
     """A ``ScenarioCache`` directory path, or any sequence of ``ScenarioArrays`` (tests)."""
     if isinstance(source, (str, os.PathLike)):
@@ -248,6 +247,208 @@ def _open_dataset(source) -> Any:
 
         return ScenarioCache(source)
     return source
+
+
+@dataclass
+class _Data:
+    """This process's share of the training set, the schedule it implies, and (rank 0) the validation loader."""
+
+    features: FeatureDataset
+    sampler: DistributedSampler
+    num_scenarios: int  # training scenarios after the data_ratio subset
+    per_rank: int  # scenarios per step and process
+    steps_per_epoch: int
+    pretrain_steps: int  # the teacher-forced schedule
+    total_steps: int  # + closed-loop fine-tuning steps
+    val_loader: DataLoader | None
+
+    def epoch_loader(self, epoch: int, step: int, seed: int, num_workers: int) -> DataLoader:
+        """The batches of ``epoch`` from ``step`` on: a pure function of (seed, epoch), so a resumed run continues
+        with exactly the batches an uninterrupted one would have drawn."""
+        self.sampler.set_epoch(epoch)
+        order = list(self.sampler)
+        skip = step - epoch * self.steps_per_epoch
+        batches = [order[i * self.per_rank : (i + 1) * self.per_rank] for i in range(skip, self.steps_per_epoch)]
+        return DataLoader(self.features, batch_sampler=batches, num_workers=num_workers, collate_fn=collate,
+                          generator=torch.Generator().manual_seed(seed + epoch))
+
+
+def _load_data(cfg: NivaConfig, train_cache, val_cache, data_ratio: float, proc: _Process) -> _Data:
+    train_set = _open_dataset(train_cache)
+    indices = subset_indices(len(train_set), data_ratio, cfg.seed)
+    if len(indices) < proc.world:
+        raise ConfigError(f"{len(indices)} training scenarios for {proc.world} processes")
+    features = FeatureDataset(train_set, cfg, indices)
+    per_rank = max(1, cfg.batch_size // proc.world)
+    sampler = DistributedSampler(features, num_replicas=proc.world, rank=proc.rank, shuffle=True, seed=cfg.seed,
+                                 drop_last=True)
+    steps_per_epoch = max(1, len(sampler) // per_rank)
+    pretrain_steps = cfg.max_steps if cfg.max_steps > 0 else cfg.epochs * steps_per_epoch
+    val_loader = None
+    if val_cache is not None and proc.is_main:
+        val_set = _open_dataset(val_cache)
+        n_val = len(val_set) if cfg.eval_scenarios <= 0 else min(cfg.eval_scenarios, len(val_set))
+        val_loader = DataLoader(FeatureDataset(val_set, cfg, range(n_val)), batch_size=per_rank, shuffle=False,
+                                num_workers=cfg.num_workers, collate_fn=collate)
+    return _Data(features, sampler, len(indices), per_rank, steps_per_epoch, pretrain_steps,
+                 pretrain_steps + cfg.finetune_steps, val_loader)
+
+
+@dataclass
+class _RunState:
+    """What a checkpoint carries besides weights, optimiser, scheduler and RNG: where the run is and its record."""
+
+    step: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)  # validation figures by step
+    val_initial: dict[str, float] = field(default_factory=dict)
+    earlier_provenance: dict[str, Any] = field(default_factory=dict)  # of the sessions before a resume
+
+
+def _resume(path: Path, cfg: NivaConfig, model: Niva, optimizer, scheduler, proc: _Process) -> _RunState:
+    """Continue from ``path`` bit for bit: weights, optimiser, scheduler, every RNG state and the step. Only the
+    ``RESUMABLE_CHANGES`` fields may differ from the checkpoint's config."""
+    state = read_state(path, proc.device)
+    saved = NivaConfig.from_dict(state["config"])
+    differ = sorted(k for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v)
+    hard = [k for k in differ if k not in RESUMABLE_CHANGES]
+    if hard:
+        raise ConfigError(f"{path}: resuming with other {', '.join(hard)} than the checkpoint's; "
+                          "use the same config/options (or a new --out)")
+    if differ and proc.is_main:
+        log.warning("resuming %s with changed %s (the schedule is no longer bit-for-bit that of one uninterrupted run)",
+                    path, ", ".join(differ))
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    run = _RunState(step=int(state["step"]), history=list(state.get("history", [])),
+                    val_initial=dict(state.get("val_initial", {})),
+                    earlier_provenance=dict(state.get("provenance") or {}))
+    set_rng_state(state["rng"])
+    return run
+
+
+def _provenance(cfg: NivaConfig, given: dict[str, Any] | None, earlier: dict[str, Any], proc: _Process
+                ) -> dict[str, Any]:
+    """What made this run (``given``: command, data fingerprint, ...; ``niva.model.provenance``) over the record of
+    the earlier sessions, with the config fingerprint, machine and device; steps and NLL are added at each save."""
+    prov: dict[str, Any] = {**earlier, **(given or {}), "config": cfg.to_dict(),
+                            "config_fingerprint": config_fingerprint(cfg), "machine": machine(),
+                            "device": str(proc.device), "world_size": proc.world}
+    if earlier.get("command") and earlier.get("command") != prov.get("command"):
+        prov["earlier_commands"] = [*earlier.get("earlier_commands", []), earlier["command"]]
+    return prov
+
+
+def _tensorboard(out_dir: Path, enabled: bool):
+    if not enabled:
+        return None
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # tensorboard imports TensorFlow when installed
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(out_dir / "tb"))
+
+
+def _train_step(model: Niva, train_model: torch.nn.Module, batch: NivaBatch, optimizer, scheduler, cfg: NivaConfig,
+                device: torch.device, finetune: bool) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """One optimiser step: the teacher-forced objective (or, after the schedule, the closed-loop fine-tuning loss of
+    ``niva.model.finetune``), backward, gradient clipping, AdamW, the LR schedule. Returns (logs, grad norm)."""
+    with _autocast(device, cfg.amp):
+        if finetune:
+            loss, logs = finetune_loss(model, batch, cfg.finetune_candidates, train_model=train_model,
+                                       constraints=True, target=cfg.finetune_target)
+        else:
+            loss, logs = training_loss(train_model, batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    optimizer.step()
+    scheduler.step()
+    return logs, grad_norm
+
+
+def _restart_dead_intentions(model: Niva, cfg: NivaConfig, step: int) -> None:
+    """``cfg.intention_reset_every``: restart the intentions no agent took lately (``Niva.reset_dead_intentions``).
+    Every process counts its own batches, so the counts are summed first and all restart the same codes alike."""
+    if dist.is_available() and dist.is_initialized():
+        dist.all_reduce(model.intention_usage)
+    dead = model.reset_dead_intentions(torch.Generator().manual_seed(cfg.seed * 100_003 + step))
+    if dead:
+        log.info("step %d: restarted unused intentions %s", step, dead)
+
+
+def _validate(model: Niva, data: _Data, cfg: NivaConfig, device: torch.device, writer, run: _RunState,
+              step: int) -> dict[str, float]:
+    """Validation figures at ``step`` (logged and added to the history; {} without a validation set). The training
+    run's random stream is left as it was, so evaluating never changes what is trained."""
+    if data.val_loader is None:
+        return {}
+    rng = rng_state()
+    res = evaluate(model, data.val_loader, device, amp=cfg.amp)
+    set_rng_state(rng)
+    if writer is not None:
+        for k, v in res.items():
+            writer.add_scalar(f"val/{k}", v, step)
+    run.history.append({"step": step, **{f"val_{k}": v for k, v in res.items()}})
+    return res
+
+
+class _TrainLog:
+    """The training curves, averaged over ``log_every`` steps: tensorboard scalars and the progress bar."""
+
+    def __init__(self, writer, bar):
+        self.writer, self.bar = writer, bar
+        self._sums: dict[str, float] = {}
+        self._steps = 0
+        self._since, self._scenes = time.time(), 0
+
+    def step(self, step: int, logs: dict[str, torch.Tensor], scenes: int, flush: bool, scheduler,
+             grad_norm: torch.Tensor) -> None:
+        self._scenes += scenes
+        for k in LOG_KEYS:
+            self._sums[k] = self._sums.get(k, 0.0) + float(logs[k])
+        self._steps += 1
+        if flush:
+            rate = self._scenes / max(time.time() - self._since, 1e-9)
+            means = {k: v / self._steps for k, v in self._sums.items()}
+            if self.writer is not None:
+                for k, v in means.items():
+                    self.writer.add_scalar(f"train/{k}", v, step)
+                self.writer.add_scalar("train/lr", scheduler.get_last_lr()[0], step)
+                self.writer.add_scalar("train/grad_norm", float(grad_norm), step)
+                self.writer.add_scalar("train/scenarios_per_s", rate, step)
+            self.bar.set_postfix(loss=f"{means['loss']:.3f}", nll=f"{means['nll']:.3f}",
+                                 kl_b=f"{means['kl_b']:.2f}", scen_s=f"{rate:.1f}", refresh=False)
+            self._sums, self._steps = {}, 0
+            self._since, self._scenes = time.time(), 0
+        self.bar.update(1)
+
+
+def _save(path: Path, model: Niva, optimizer, scheduler, run: _RunState, prov: dict[str, Any], cfg: NivaConfig,
+          data: _Data, data_ratio: float, wall_s: float | None = None) -> None:
+    """The checkpoint of ``run.step`` (rank 0 only), its provenance brought up to date; ``wall_s`` at the end of
+    the run (added to the earlier sessions' wall time)."""
+    prov.update(steps=run.step, batch_size=cfg.batch_size, num_train_scenarios=data.num_scenarios,
+                val_final=run.history[-1] if run.history else None)
+    if wall_s is not None:
+        prov["wall_s"] = float(run.earlier_provenance.get("wall_s") or 0.0) + wall_s  # all sessions of a resume
+    save_checkpoint(path, model, optimizer, scheduler, run.step,
+                    {"history": run.history, "val_initial": run.val_initial, "data_ratio": data_ratio,
+                     "num_train_scenarios": data.num_scenarios, "provenance": prov})
+
+
+def _end_pretraining_on_plateau(data: _Data, run: _RunState, rule: PlateauRule | None, cfg: NivaConfig,
+                                optimizer, scheduler) -> None:
+    """At a validation-NLL plateau the teacher-forced stage ends here: fine-tuning and the LR schedule (which read
+    ``data.pretrain_steps``) follow from the next step, whose rate is set now as ``LambdaLR`` would have set it."""
+    end = pretrain_end(run.history, rule, data.pretrain_steps) if rule is not None else data.pretrain_steps
+    if end == data.pretrain_steps:
+        return
+    data.pretrain_steps, data.total_steps = end, end + cfg.finetune_steps
+    for group, base in zip(optimizer.param_groups, scheduler.base_lrs, strict=True):
+        group["lr"] = base * lr_factor(scheduler.last_epoch, cfg, end)
+
+
+# ============================================================================================== the loop
 
 
 def train(
@@ -267,6 +468,7 @@ def train(
     tensorboard: bool = True,
     threads: int | None = None,
     provenance: dict[str, Any] | None = None,
+    early_stop: PlateauRule | None = None,
 ) -> TrainResult:
     """Train NIVA; returns where the checkpoint is and what it cost. ``train_cache`` / ``val_cache``: cache dirs
     (``niva preprocess`` output) or sequences of ``ScenarioArrays``. ``resume=True`` continues from
@@ -274,261 +476,95 @@ def train(
     threads on CPU (default 1: on a shared machine more threads oversubscribe the cores and run many times
     slower; pass 2+ on an idle one). ``provenance``: what made this run (command, data fingerprint, ...;
     ``niva.model.provenance``), completed here with the config fingerprint, steps, wall time, machine and the final
-    validation NLL, and stored in the checkpoint and ``summary.json``."""
-    seed = cfg.seed if seed is None else seed
-    cfg = cfg.replace(seed=seed)
-    if max_steps is not None:
-        cfg = cfg.replace(max_steps=max_steps)
-    if batch_size is not None:
-        cfg = cfg.replace(batch_size=batch_size)
+    validation NLL, and stored in the checkpoint and ``summary.json``. ``early_stop``: end the teacher-forced
+    stage at a validation-NLL plateau (``niva.model.early_stop``; needs ``val_cache``), fine-tuning follows."""
+    overrides = {"seed": cfg.seed if seed is None else seed, "max_steps": max_steps, "batch_size": batch_size}
+    cfg = cfg.replace(**{k: v for k, v in overrides.items() if v is not None})
+    seed = cfg.seed
     out_dir = Path(out_dir)
-    world, rank, local_rank = _dist_info()
-    distributed = world > 1
-    if distributed and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    if device is None:
-        device = f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
-    if dev.type == "cpu":
-        torch.set_num_threads(threads or 1)
-    if dev.type == "cuda":
-        torch.cuda.set_device(dev)
-    is_main = rank == 0
+    ckpt_path = out_dir / "last.pt"
+    proc = _start_process(device, threads)
+    dev = proc.device
+    data = _load_data(cfg, train_cache, val_cache, data_ratio, proc)
 
-    # ---------------------------------------------------------------- data
-    train_set = _open_dataset(train_cache)
-    indices = subset_indices(len(train_set), data_ratio, seed)
-    if len(indices) < world:
-        raise ConfigError(f"{len(indices)} training scenarios for {world} processes")
-    features = FeatureDataset(train_set, cfg, indices)
-    per_rank = max(1, cfg.batch_size // world)
-    sampler = DistributedSampler(features, num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True)
-    steps_per_epoch = max(1, len(sampler) // per_rank)
-    pretrain_steps = cfg.max_steps if cfg.max_steps > 0 else cfg.epochs * steps_per_epoch
-    total_steps = pretrain_steps + cfg.finetune_steps  # closed-loop fine-tuning (if any) after the schedule
-    val_loader = None
-    if val_cache is not None and is_main:
-        val_set = _open_dataset(val_cache)
-        n_val = len(val_set) if cfg.eval_scenarios <= 0 else min(cfg.eval_scenarios, len(val_set))
-        val_loader = DataLoader(FeatureDataset(val_set, cfg, range(n_val)), batch_size=per_rank, shuffle=False,
-                                num_workers=cfg.num_workers, collate_fn=collate)
-
-    # ---------------------------------------------------------------- model, optimiser, schedule
     torch.manual_seed(seed)
     model = Niva(cfg).to(dev)
     optimizer = make_optimizer(model, cfg)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, pretrain_steps))
-    step = 0
-    resumed_provenance: dict[str, Any] = {}
-    history: list[dict[str, Any]] = []
-    val_initial: dict[str, float] = {}
-    ckpt_path = out_dir / "last.pt"
-    if resume and ckpt_path.is_file():
-        state = read_state(ckpt_path, dev)
-        saved = NivaConfig.from_dict(state["config"])
-        differ = sorted(k for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v)
-        hard = [k for k in differ if k not in RESUMABLE_CHANGES]
-        if hard:
-            raise ConfigError(f"{ckpt_path}: resuming with other {', '.join(hard)} than the checkpoint's; "
-                             "use the same config/options (or a new --out)")
-        if differ and is_main:
-            print(f"resuming {ckpt_path} with changed {', '.join(differ)} (the schedule is no longer bit-for-bit "
-                  "that of one uninterrupted run)", flush=True)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        step = int(state["step"])
-        history = list(state.get("history", []))
-        resumed_provenance = dict(state.get("provenance") or {})
-        val_initial = dict(state.get("val_initial", {}))
-        set_rng_state(state["rng"])
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, data.pretrain_steps))
+    run = _resume(ckpt_path, cfg, model, optimizer, scheduler, proc) if resume and ckpt_path.is_file() else _RunState()
+    _end_pretraining_on_plateau(data, run, early_stop, cfg, optimizer, scheduler)  # as a resumed run's history says
     train_model = model
-    if distributed:
+    if proc.world > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dev.index] if dev.type == "cuda" else None
-        )
+            model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    writer = None
-    if is_main and tensorboard:
-        os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # tensorboard imports TensorFlow when installed
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(out_dir / "tb"))
-    if is_main:
+    writer = _tensorboard(out_dir, proc.is_main and tensorboard)
+    if proc.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         cfg.to_yaml(out_dir / "config.yaml")
-
-    def run_eval(tag_step: int) -> dict[str, float]:
-        if val_loader is None:
-            return {}
-        res = evaluate(model, val_loader, dev, amp=cfg.amp)
-        if writer is not None:
-            for k, v in res.items():
-                writer.add_scalar(f"val/{k}", v, tag_step)
-        history.append({"step": tag_step, **{f"val_{k}": v for k, v in res.items()}})
-        return res
-
-    if eval_initial and step == 0 and is_main and val_loader is not None:
-        rng = rng_state()  # evaluation must not change the training run's random stream
-        val_initial = run_eval(0)
-        set_rng_state(rng)
-
-    from niva.model.provenance import config_fingerprint, machine
-
-    earlier = resumed_provenance
-    prov: dict[str, Any] = {**earlier, **(provenance or {}), "config": cfg.to_dict(),
-                            "config_fingerprint": config_fingerprint(cfg), "machine": machine(), "device": str(dev),
-                            "world_size": world}
-    if earlier.get("command") and earlier.get("command") != prov.get("command"):
-        prov["earlier_commands"] = [*earlier.get("earlier_commands", []), earlier["command"]]
-    earlier_wall = float(earlier.get("wall_s") or 0.0)
-
-    def checkpoint(at_step: int, wall_s: float | None = None) -> None:
-        if is_main:
-            prov.update(steps=at_step, batch_size=cfg.batch_size, num_train_scenarios=len(indices),
-                        val_final=history[-1] if history else None)
-            if wall_s is not None:
-                prov["wall_s"] = earlier_wall + wall_s  # all sessions of a resumed run
-            save_checkpoint(ckpt_path, model, optimizer, scheduler, at_step,
-                            {"history": history, "val_initial": val_initial, "data_ratio": data_ratio,
-                             "num_train_scenarios": len(indices), "provenance": prov})
-
-    # ---------------------------------------------------------------- loop
-    from tqdm import tqdm
+    if eval_initial and run.step == 0 and data.val_loader is not None:
+        run.val_initial = _validate(model, data, cfg, dev, writer, run, 0)
+    prov = _provenance(cfg, provenance, run.earlier_provenance, proc)
 
     mem = PeakMemory(dev)
-    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not (progress and is_main),
-               dynamic_ncols=True)
+    bar = progress_bar(total=data.total_steps, initial=run.step, desc="train", unit="step",
+                       disable=not (progress and proc.is_main), dynamic_ncols=True)
     model.train()
     started = time.time()
+    log = _TrainLog(writer, bar)
     scenes_done = 0
-    t_window, s_window = time.time(), 0
-    logs_acc: dict[str, float] = {}
-    n_acc = 0
-    val_last: dict[str, float] = {}
-    epoch = step // steps_per_epoch
+    epoch = run.step // data.steps_per_epoch
     try:
-        while step < total_steps:
-            sampler.set_epoch(epoch)
-            order = list(sampler)
-            skip = step - epoch * steps_per_epoch
-            batches = [order[i * per_rank : (i + 1) * per_rank] for i in range(skip, steps_per_epoch)]
-            loader = DataLoader(features, batch_sampler=batches, num_workers=cfg.num_workers, collate_fn=collate,
-                                generator=torch.Generator().manual_seed(seed + epoch))
-            for batch in loader:
+        while run.step < data.total_steps:
+            for batch in data.epoch_loader(epoch, run.step, seed, cfg.num_workers):
                 batch = batch.to(dev)
                 mem.begin()
-                with _autocast(dev, cfg.amp):
-                    if step >= pretrain_steps:  # closed-loop fine-tuning (niva.model.finetune)
-                        loss, logs = finetune_loss(model, batch, cfg.finetune_candidates, train_model=train_model,
-                                                   constraints=True, target=cfg.finetune_target)
-                    else:
-                        loss, logs = training_loss(train_model, batch)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                optimizer.step()
-                scheduler.step()
+                logs, grad_norm = _train_step(model, train_model, batch, optimizer, scheduler, cfg, dev,
+                                              finetune=run.step >= data.pretrain_steps)
                 mem.end()
-                step += 1
-                scenes_done += batch.num_scenes * world
-                s_window += batch.num_scenes * world
-                for k in LOG_KEYS:
-                    logs_acc[k] = logs_acc.get(k, 0.0) + float(logs[k])
-                n_acc += 1
-                if step % cfg.log_every == 0 or step == total_steps:
-                    rate = s_window / max(time.time() - t_window, 1e-9)
-                    means = {k: v / n_acc for k, v in logs_acc.items()}
-                    if writer is not None:
-                        for k, v in means.items():
-                            writer.add_scalar(f"train/{k}", v, step)
-                        writer.add_scalar("train/lr", scheduler.get_last_lr()[0], step)
-                        writer.add_scalar("train/grad_norm", float(grad_norm), step)
-                        writer.add_scalar("train/scenarios_per_s", rate, step)
-                    bar.set_postfix(loss=f"{means['loss']:.3f}", nll=f"{means['nll']:.3f}",
-                                    kl_b=f"{means['kl_b']:.2f}", scen_s=f"{rate:.1f}", refresh=False)
-                    logs_acc, n_acc = {}, 0
-                    t_window, s_window = time.time(), 0
-                bar.update(1)
-                if step % cfg.eval_every == 0 and step < total_steps:
-                    rng = rng_state()
-                    val_last = run_eval(step)
-                    set_rng_state(rng)
-                if step % cfg.checkpoint_every == 0 and step < total_steps:
-                    checkpoint(step)
-                if step >= total_steps:
+                run.step += 1
+                if cfg.intention_reset_every > 0 and run.step < data.pretrain_steps \
+                        and run.step % cfg.intention_reset_every == 0:
+                    _restart_dead_intentions(model, cfg, run.step)
+                scenes_done += batch.num_scenes * proc.world
+                log.step(run.step, logs, batch.num_scenes * proc.world, scheduler=scheduler, grad_norm=grad_norm,
+                         flush=run.step % cfg.log_every == 0 or run.step == data.total_steps)
+                if run.step >= data.total_steps:
                     break
+                if run.step % cfg.eval_every == 0:
+                    _validate(model, data, cfg, dev, writer, run, run.step)
+                    _end_pretraining_on_plateau(data, run, early_stop, cfg, optimizer, scheduler)
+                    if run.step >= data.total_steps:  # a plateau without fine-tuning steps: done
+                        break
+                if run.step % cfg.checkpoint_every == 0 and proc.is_main:
+                    _save(ckpt_path, model, optimizer, scheduler, run, prov, cfg, data, data_ratio)
             epoch += 1
     finally:
         bar.close()
     wall = time.time() - started
-    rng = rng_state()
-    val_last = run_eval(step) if val_loader is not None else val_last
-    set_rng_state(rng)
-    checkpoint(step, wall)
+
+    val_final = _validate(model, data, cfg, dev, writer, run, run.step)
+    if proc.is_main:
+        _save(ckpt_path, model, optimizer, scheduler, run, prov, cfg, data, data_ratio, wall_s=wall)
     result = TrainResult(
         checkpoint_path=str(ckpt_path),
         num_parameters=model.num_parameters(),
-        steps=step,
+        steps=run.step,
         wall_s=wall,
         scenarios_per_s=scenes_done / max(wall, 1e-9),
         peak_memory_bytes=int(mem.peak),
         peak_memory_kind=mem.kind,
-        val_initial=val_initial,
-        val_final=val_last,
+        val_initial=run.val_initial,
+        val_final=val_final,
         out_dir=str(out_dir),
     )
-    if is_main:
-        summary = {**asdict(result), "config": cfg.to_dict(), "device": str(dev), "world_size": world,
-                   "provenance": prov,
-                   "batch_size": cfg.batch_size, "num_train_scenarios": len(indices), "data_ratio": data_ratio}
+    if proc.is_main:
+        summary = {**asdict(result), "config": cfg.to_dict(), "device": str(dev), "world_size": proc.world,
+                   "provenance": prov, "batch_size": cfg.batch_size, "num_train_scenarios": data.num_scenarios,
+                   "data_ratio": data_ratio}
         atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=1))
     if writer is not None:
         writer.close()
-    if distributed:
+    if proc.world > 1:
         dist.barrier()
     return result
-
-
-# ============================================================================================== data preparation
-
-
-def ensure_synthetic_cache(data_dir: str | os.PathLike = "data/synth", cache_root: str | os.PathLike = "data/cache/synth",
-                           workers: int = 2, splits: Sequence[str] = ("training", "validation")) -> dict[str, Path]:
-    """The default data: generate the synthetic WOMD-format set with ``niva synth`` if it is missing, then build
-    (or reuse) its preprocessed caches. Returns ``{split: cache_dir}``."""
-    import subprocess
-    import sys
-
-    from niva.data.cache import preprocess
-    from niva.data.womd import expand_paths, split_glob
-
-    data_dir, cache_root = Path(data_dir), Path(cache_root)
-    out: dict[str, Path] = {}
-    for split in splits:
-        try:
-            sources = expand_paths(split_glob(data_dir, split))
-        except (FileNotFoundError, ValueError):
-            sources = []
-        if not sources:
-            print(f"no synthetic {split} data in {data_dir}: generating it (niva synth)", flush=True)
-            subprocess.run([sys.executable, "-m", "niva.cli", "synth", "--out", str(data_dir), "--profile", "default",
-                            "--workers", str(workers)], check=True)
-            sources = expand_paths(split_glob(data_dir, split))
-        target = cache_root / split
-        preprocess(sources, target, workers=workers, progress=True)  # incremental: complete shards are reused
-        out[split] = target
-    return out
-
-
-def ensure_womd_cache(womd_dir: str | os.PathLike, cache_root: str | os.PathLike, workers: int = 4) -> dict[str, Path]:
-    """Preprocess (or reuse) the training and validation splits of a WOMD download."""
-    from niva.data.cache import preprocess
-    from niva.data.womd import expand_paths, split_glob
-
-    out = {}
-    for split in ("training", "validation"):
-        target = Path(cache_root) / split
-        preprocess(expand_paths(split_glob(womd_dir, split)), target, workers=workers, progress=True)
-        out[split] = target
-    return out

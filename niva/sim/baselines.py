@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from niva.sim.batch import CURRENT_INDEX, SimBatch
+from niva.data.scenario import CURRENT_TIME_INDEX
+from niva.sim.batch import SimBatch
 from niva.sim.policy import Policy, StepObservation
 
 
@@ -31,8 +32,9 @@ class ConstantVelocityPolicy(Policy):
 
     def start(self, batch: SimBatch, num_rollouts: int, seeds: np.ndarray) -> dict[str, Any]:
         hist = batch.history
-        both = batch.history_valid[:, :, CURRENT_INDEX] & batch.history_valid[:, :, CURRENT_INDEX - 1]
-        delta = np.where(both[..., None], hist[:, :, CURRENT_INDEX, :3] - hist[:, :, CURRENT_INDEX - 1, :3], 0.0)
+        now = CURRENT_TIME_INDEX
+        both = batch.history_valid[:, :, now] & batch.history_valid[:, :, now - 1]
+        delta = np.where(both[..., None], hist[:, :, now, :3] - hist[:, :, now - 1, :3], 0.0)
         rngs = [np.random.default_rng(int(s)) for s in seeds] if self.noise_std > 0 else None
         counts = [batch.num_agents(b) for b in range(batch.batch_size)]
         return {"delta": delta.astype(np.float32), "rngs": rngs, "rollouts": num_rollouts, "counts": counts}
@@ -66,7 +68,7 @@ class LogReplayPolicy(Policy):
             raise RuntimeError("log-replay needs the logged future (the runner attaches it for uses_logged_future)")
         future = batch.logged_future.copy()
         if self.invalid == "hold":
-            last = batch.history[:, :, CURRENT_INDEX, :].copy()  # sim agents are valid at step 10
+            last = batch.history[:, :, CURRENT_TIME_INDEX, :].copy()  # sim agents are valid at step 10
             for t in range(future.shape[2]):
                 ok = batch.logged_future_valid[:, :, t]
                 last = np.where(ok[..., None], future[:, :, t, :], last)

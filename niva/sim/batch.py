@@ -14,11 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from niva.data.scenario import ScenarioArrays, TrafficSignals, Tracks
+from niva.data.scenario import CURRENT_TIME_INDEX, ScenarioArrays, Tracks, TrafficSignals
 from niva.sim.rollouts import NUM_FUTURE_STEPS
 
-NUM_HISTORY_STEPS = 11  # steps 0..10; step 10 is "now"
-CURRENT_INDEX = NUM_HISTORY_STEPS - 1
+NUM_HISTORY_STEPS = CURRENT_TIME_INDEX + 1  # steps 0..10; step 10 is "now"
 TOTAL_STEPS = NUM_HISTORY_STEPS + NUM_FUTURE_STEPS
 
 
@@ -132,7 +131,7 @@ def build_batch(scenarios: Sequence[ScenarioArrays], seeds: Sequence[int], inclu
         if future_valid is not None:
             future_valid[b, :k] = tr.valid[ix, h:TOTAL_STEPS]
         for f, name in enumerate(("length", "width", "height")):
-            size[b, :k, f] = getattr(tr, name)[ix, CURRENT_INDEX]
+            size[b, :k, f] = getattr(tr, name)[ix, CURRENT_TIME_INDEX]
     return SimBatch(
         scenario_ids=tuple(arr.scenario_id for arr in scenarios),
         seeds=np.asarray([int(s) for s in seeds], np.int64),

@@ -7,8 +7,9 @@ more aggressive": infer ``q(b)`` and ``q(z)`` from an observed trajectory, then 
 The aggressiveness direction (:func:`fit_style_direction`): for vehicles of training scenarios with at least
 ``min_future_steps`` logged future steps, regress the mean logged speed over the future on the recognition
 model's ``q(b)`` mean (ridge, on the agents of every other scenario), and take the unit vector ``u`` of the
-coefficients, signed so that larger values mean faster. Because ``b ~ N(0, I)`` a priori, ``s = b . u`` is in prior standard deviations:
-``s = +2`` is a driver more aggressive than ~98 % of the population along the direction that best predicts speed.
+coefficients, signed so that larger values mean faster. Because ``b ~ N(0, I)`` a priori, ``s = b . u`` is in prior
+standard deviations: ``s = +2`` is a driver more aggressive than ~98 % of the population along the direction that best
+predicts speed.
 The fit reports how well it predicts on the held-out scenarios (correlation of ``s`` with mean speed), and - on the
 project's synthetic data, whose ``latents/*.parquet`` sidecar holds each agent's true generating style - how well
 ``s`` correlates with that true style. These figures are stored with the direction (JSON beside the checkpoint).
@@ -17,6 +18,7 @@ project's synthetic data, whose ``latents/*.parquet`` sidecar holds each agent's
 from __future__ import annotations
 
 import json
+import logging
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,6 +29,8 @@ import torch
 
 from niva.data.features import NivaBatch, collate, scene_features
 from niva.sim.sampler import Controls
+
+log = logging.getLogger(__name__)
 
 VEHICLE = 1
 
@@ -208,9 +212,9 @@ def fit_style_direction(model, scenarios: Iterable, *, max_scenarios: int = 200,
 
     it = scenarios
     if progress:
-        from tqdm import tqdm
+        from niva.progress import progress_bar
 
-        it = tqdm(scenarios, total=max_scenarios, desc="style direction", unit="scenario")
+        it = progress_bar(scenarios, total=max_scenarios, desc="style direction", unit="scenario")
     for k, arr in enumerate(it):
         if k >= max_scenarios:
             break
@@ -308,6 +312,10 @@ def training_scenarios(data: str | os.PathLike = "data/synth", split: str = "tra
         yield scenario_from_proto(proto)
 
 
+def _format_corr(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
 def ensure_style_direction(model, checkpoint: str | os.PathLike | None, data: str | os.PathLike = "data/synth",
                            max_scenarios: int = 100, progress: bool = True) -> StyleDirection:
     """The checkpoint's aggressiveness direction: loaded from beside it, else fitted on ``data``'s training split
@@ -319,7 +327,7 @@ def ensure_style_direction(model, checkpoint: str | os.PathLike | None, data: st
         if stored.checkpoint_sha256 == digest:
             return stored
         if progress:
-            print(f"style direction: {path} was fitted for another version of {checkpoint}; refitting")
+            log.info("style direction: %s was fitted for another version of %s; refitting", path, checkpoint)
     latents = Path(data) / "latents"
     direction = fit_style_direction(model, training_scenarios(data), max_scenarios=max_scenarios,
                                     latents_dir=latents if latents.is_dir() else None,
@@ -328,10 +336,8 @@ def ensure_style_direction(model, checkpoint: str | os.PathLike | None, data: st
     if path is not None:
         direction.save(path)
     if progress:
-        print(f"style direction: {direction.n_agents} vehicles; corr(s, mean speed) held-out "
-              f"{direction.corr_speed_heldout:.3f}; corr(s, true style) "
-              f"{'n/a' if direction.corr_true_style is None else f'{direction.corr_true_style:.3f}'}"
-              f" (the speed target itself vs true style: "
-              f"{'n/a' if direction.corr_target_true_style is None else f'{direction.corr_target_true_style:.3f}'})"
-              + (f"; saved {path}" if path else ""))
+        log.info("style direction: %d vehicles; corr(s, mean speed) held-out %.3f; corr(s, true style) %s (the speed "
+                 "target itself vs true style: %s)%s", direction.n_agents, direction.corr_speed_heldout,
+                 _format_corr(direction.corr_true_style), _format_corr(direction.corr_target_true_style),
+                 f"; saved {path}" if path else "")
     return direction

@@ -10,29 +10,12 @@ the only thing that changes between cells is the chosen agent's one factor. All 
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
-
-from niva.argtypes import positive
-
-
-def add_control_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options ``niva plot`` gains for the control grid (called from ``niva/jobs/plot_cmd.py``)."""
-    g = parser.add_argument_group("control grid (--control; needs --checkpoint, not --rollouts)")
-    g.add_argument("--control", action="store_true", help="plot a grid of one agent's rollouts: intentions x styles")
-    g.add_argument("--checkpoint", default=None, help="NIVA checkpoint (default: the `make train` one)")
-    g.add_argument("--agent", type=int, default=None, help="object id of the agent to control (default: the "
-                   "evaluated vehicle that travels farthest)")
-    g.add_argument("--styles", default="-2,0,2", help="aggressiveness values (prior std) for the rows")
-    g.add_argument("--control-rollouts", type=positive, default=8, help="rollouts per cell")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--style-data", default="data/synth",
-                   help="data set whose training split fits the aggressiveness direction when none is saved")
 
 
 def _pick_agent(arr, requested: int | None) -> int:
@@ -97,8 +80,8 @@ def plot_control_grid(arr, poses: np.ndarray, j: int, scene, styles, out_path: s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from niva.data.scenario import MapType
     from niva.atomic import atomic_write_with
+    from niva.data.scenario import MapType
 
     S, K, R, N, T, _ = poses.shape
     origin = scene.origin
@@ -128,7 +111,8 @@ def plot_control_grid(arr, poses: np.ndarray, j: int, scene, styles, out_path: s
                 if n == j or not scene.valid[n, scene.current_index]:
                     continue
                 for r in range(R):
-                    ax.plot(poses[si, k, r, n, :, 0], poses[si, k, r, n, :, 1], color="#9a9a9a", lw=0.3, alpha=0.4, zorder=2)
+                    ax.plot(poses[si, k, r, n, :, 0], poses[si, k, r, n, :, 1], color="#9a9a9a", lw=0.3, alpha=0.4,
+                            zorder=2)
                 ax.plot(*hist[n, hist_valid[n], :2].T, color="#606060", lw=0.8, zorder=3)
             if fut_valid.any():
                 ax.plot(*fut[fut_valid, :2].T, color="black", lw=0.8, ls="--", zorder=4)
@@ -157,35 +141,34 @@ def plot_control_grid(arr, poses: np.ndarray, j: int, scene, styles, out_path: s
     return out_path
 
 
-def run_control(args: argparse.Namespace) -> int:
-    """``niva plot --control``: one PNG per chosen scenario under ``--out``."""
+def control_plots(data, out: str | os.PathLike, styles: Sequence[float], *,
+                  checkpoint: str | os.PathLike | None = None, scenarios: Sequence[str] | None = None,
+                  agent: int | None = None, num_rollouts: int = 8, seed: int = 0,
+                  style_data: str | os.PathLike = "data/synth") -> Iterator[Path]:
+    """``niva plot --control``: the grid PNG ``out/<scenario_id>_control.png`` of each scenario of ``scenarios``
+    (default: the first of ``data``), yielded as each is written; ``checkpoint`` None: the default one, whose
+    aggressiveness direction is fitted on ``style_data``'s training split when none is saved beside it."""
     from niva.data.scenario import scenario_from_proto
     from niva.data.womd import read_scenarios
+    from niva.model.checkpoint import load_checkpoint
+    from niva.model.provenance import default_checkpoint
     from niva.sim.control import ensure_style_direction
-    from niva.sim.niva_policy import default_checkpoint, load_model
 
-    try:
-        checkpoint = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
-        model, _ = load_model(checkpoint)
-        styles = [float(s) for s in str(args.styles).split(",") if s.strip()]
-        direction = ensure_style_direction(model, checkpoint, data=args.style_data)
-        wanted = set(args.scenarios or [])
-        arrays = []
-        for proto in read_scenarios(args.data):
-            if (not wanted and not arrays) or proto.scenario_id in wanted:
-                arrays.append(scenario_from_proto(proto))
-            if (not wanted and arrays) or (wanted and len(arrays) == len(wanted)):
-                break
-        if not arrays:
-            raise ValueError(f"no scenario {sorted(wanted)} in {args.data}" if wanted else f"no scenario in {args.data}")
-        for arr in arrays:
-            track = _pick_agent(arr, args.agent)
-            poses, j, scene = control_grid(model, arr, agent_track=track, styles=styles, direction=direction,
-                                           num_rollouts=args.control_rollouts, seed=args.seed)
-            path = plot_control_grid(arr, poses, j, scene, styles, Path(args.out) / f"{arr.scenario_id}_control.png",
-                                     direction)
-            print(path)
-    except (FileNotFoundError, KeyError, ValueError) as exc:
-        print(f"niva plot --control: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    checkpoint = Path(checkpoint) if checkpoint else default_checkpoint()
+    model, _ = load_checkpoint(checkpoint)
+    styles = list(styles)
+    direction = ensure_style_direction(model, checkpoint, data=style_data)
+    wanted = set(scenarios or [])
+    arrays = []
+    for proto in read_scenarios(data):
+        if (not wanted and not arrays) or proto.scenario_id in wanted:
+            arrays.append(scenario_from_proto(proto))
+        if (not wanted and arrays) or (wanted and len(arrays) == len(wanted)):
+            break
+    if not arrays:
+        raise ValueError(f"no scenario {sorted(wanted)} in {data}" if wanted else f"no scenario in {data}")
+    for arr in arrays:
+        track = _pick_agent(arr, agent)
+        poses, j, scene = control_grid(model, arr, agent_track=track, styles=styles, direction=direction,
+                                       num_rollouts=num_rollouts, seed=seed)
+        yield plot_control_grid(arr, poses, j, scene, styles, Path(out) / f"{arr.scenario_id}_control.png", direction)

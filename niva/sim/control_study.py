@@ -26,8 +26,8 @@ import torch
 
 from niva.data.features import collate, nearest_leader, scene_features
 from niva.data.lane_graph import MANOEUVRES, LaneGraph, end_speed
-from niva.data.scenario import ScenarioArrays
-from niva.sim.batch import CURRENT_INDEX, build_batch, scenario_seed, signal_schedule
+from niva.data.scenario import CURRENT_TIME_INDEX, ScenarioArrays
+from niva.sim.batch import build_batch, scenario_seed, signal_schedule
 from niva.sim.niva_policy import NivaPolicy
 from niva.sim.rollouts import Rollouts
 from niva.sim.sampler import Controls
@@ -210,7 +210,8 @@ def collect_agents(model, scenarios: Iterable[ScenarioArrays], *, truth: dict | 
         object_id=np.asarray(cols["object_id"], np.int64), agent_type=np.asarray(cols["agent_type"], np.int64),
         style_mean=np.stack(cols["style_mean"]).astype(np.float32),
         intention_probs=np.stack(cols["intention_probs"]).astype(np.float32),
-        mean_speed=np.asarray(cols["mean_speed"], np.float64), future_speed=np.asarray(cols["future_speed"], np.float64),
+        mean_speed=np.asarray(cols["mean_speed"], np.float64),
+        future_speed=np.asarray(cols["future_speed"], np.float64),
         speed_now=np.asarray(cols["speed_now"], np.float64), end_local=np.asarray(cols["end_local"], np.float64),
         log_label=np.asarray(cols["log_label"], str), feasible=np.asarray(cols["feasible"], bool),
         true_style=np.asarray(cols["true_style"], np.float64), true_intention=np.asarray(cols["true_intention"], str),
@@ -332,8 +333,8 @@ def sweep_measures(arr: ScenarioArrays, rollouts: Rollouts, tracks: Sequence[int
     traj = torch.as_tensor(rollouts.trajectory)  # [R, N, T, 4]
     R, N, T, _ = traj.shape
     sim_tracks = np.flatnonzero(arr.is_sim_agent)
-    size = np.stack([tr.length[sim_tracks, CURRENT_INDEX], tr.width[sim_tracks, CURRENT_INDEX],
-                     tr.height[sim_tracks, CURRENT_INDEX]], -1).astype(np.float32)
+    size = np.stack([tr.length[sim_tracks, CURRENT_TIME_INDEX], tr.width[sim_tracks, CURRENT_TIME_INDEX],
+                     tr.height[sim_tracks, CURRENT_TIME_INDEX]], -1).astype(np.float32)
     order = {int(o): i for i, o in enumerate(tr.object_id[sim_tracks])}
     size = size[[order[int(o)] for o in rollouts.object_id]]
     has, gap, _ = nearest_leader(traj, torch.ones(R, N, T, dtype=torch.bool),

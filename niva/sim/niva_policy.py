@@ -7,66 +7,26 @@ translates between the harness's :class:`SimBatch` (sim agents, world frame) and
 batch). Tracks that are not sim agents (not valid at step 10) stay in the model batch as history context only.
 
 All random draws of a scenario come from its runner seed, so its rollouts do not depend on batching or workers.
+The policy never trains: a missing checkpoint is a one-line ``CheckpointMissing``; the jobs make the default one
+first (``niva.jobs.prepare.ensure_default_checkpoint``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from niva.model.config import ConfigError
 from niva.data.features import collate, scene_features
+from niva.devices import resolve_device
+from niva.model.checkpoint import load_checkpoint
+from niva.model.config import ConfigError
 from niva.sim.batch import NUM_HISTORY_STEPS, SimBatch
 from niva.sim.policy import Policy, StepObservation
 from niva.sim.sampler import ClosedLoopSampler, Controls, SamplerOptions, SamplerState, auto_rows_per_call
-
-def default_checkpoint() -> Path:
-    """The default NIVA checkpoint: the shipped ``models/niva_cpu.pt`` (what `make train` reproduces) when the
-    checkout has it, else where `niva train --profile cpu` leaves its final checkpoint."""
-    from niva.model.provenance import SHIPPED_CHECKPOINT
-    from niva.model.train import DEFAULT_CPU_CHECKPOINT
-
-    return SHIPPED_CHECKPOINT if SHIPPED_CHECKPOINT.is_file() else Path(DEFAULT_CPU_CHECKPOINT)
-
-
-def ensure_default_checkpoint(progress: bool = True, data_dir: str | os.PathLike | None = None) -> Path:
-    """The default CPU checkpoint: the shipped one, checked against the data it will be evaluated on (``data_dir``,
-    a synthetic set; :func:`niva.model.provenance.check_fits` refuses another generator version or a stale config
-    with how to retrain), or - in a checkout without it - trained first (`niva train --profile cpu`).
-
-    Why: `make eval-val` on a fresh clone must produce NIVA rows without a manual training step, and reuse the
-    checkpoint afterwards. Training runs as `niva train --profile cpu --resume` in a child process (its own progress
-    bar and thread settings), exactly what `make train` runs; a run is complete when its `summary.json` exists
-    (written at the very end), so an interrupted one is resumed from its last periodic checkpoint, never mistaken
-    for a finished one.
-    """
-    import subprocess
-    import sys
-
-    from niva.model.provenance import SHIPPED_CHECKPOINT, check_fits
-
-    if SHIPPED_CHECKPOINT.is_file():
-        check_fits(SHIPPED_CHECKPOINT, data_dir, profile="cpu")
-        return SHIPPED_CHECKPOINT
-    path = default_checkpoint()
-    if path.is_file() and (path.parent / "summary.json").is_file():
-        check_fits(path, data_dir)
-        return path
-    what = "resuming the interrupted training" if path.is_file() else "training the default CPU profile first"
-    print(f"niva policy: no finished checkpoint at {path}; {what} (`make train`)", flush=True)
-    cmd = [sys.executable, "-m", "niva.cli", "train", "--profile", "cpu", "--resume"]
-    cmd += [] if progress else ["--no-progress"]
-    rc = subprocess.run(cmd).returncode
-    if rc != 0:
-        raise RuntimeError(f"training the default NIVA checkpoint failed (exit {rc}): {' '.join(cmd)}")
-    if not path.is_file():
-        raise FileNotFoundError(f"`{' '.join(cmd)}` finished but wrote no checkpoint at {path}")
-    return path
 
 
 def _flag(value) -> bool:
@@ -76,26 +36,6 @@ def _flag(value) -> bool:
             raise ConfigError(f"expected true or false, got {value!r}")
         return value.lower() in ("true", "1", "yes")
     return bool(value)
-
-
-def resolve_device(device: str | torch.device | None) -> torch.device:
-    if device in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
-def load_model(checkpoint: str | os.PathLike, device: torch.device | str = "cpu"):
-    """(model in eval mode, config) from a training checkpoint (``niva.model.train.load_checkpoint``)."""
-    from niva.model.checkpoint import CheckpointError
-    from niva.model.train import load_checkpoint
-
-    try:
-        model, cfg = load_checkpoint(checkpoint, map_location=device)
-    except RuntimeError as exc:  # state_dict mismatch: a checkpoint of an older/newer model version
-        first = str(exc).strip().splitlines()
-        raise CheckpointError(f"NIVA checkpoint {checkpoint} does not fit the current model code "
-                         f"({' '.join(l.strip() for l in first[:2])}); retrain it (`make train`)") from exc
-    return model.eval(), cfg
 
 
 class NivaPolicy(Policy):
@@ -116,13 +56,14 @@ class NivaPolicy(Policy):
     def __init__(self, checkpoint: str | os.PathLike | None = None, model=None, n_map: int | None = None,
                  n_agent: int | None = None, device: str | None = "cpu", noise: str | None = None, cached: bool = True,
                  noise_scale: float | None = None, constraints: bool | None = None,
-                 safety_gap: float | None = None, road_guard: bool | str | None = None, intention: str | int | None = None, aggressiveness: str | float | None = None,
+                 safety_gap: float | None = None, road_guard: bool | str | None = None, rest_speed: float | None = None,
+                 intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
         if model is None:
             if checkpoint is None:
                 raise ConfigError("the niva policy needs --checkpoint PATH (train one with `make train`)")
-            model, _ = load_model(checkpoint, self.device)
+            model, _ = load_checkpoint(checkpoint, self.device)  # a missing file: CheckpointMissing, never training
         self.model = model.to(self.device).eval()
         self.checkpoint = None if checkpoint is None else str(checkpoint)
         cfg = self.model.cfg  # the checkpoint's own sampling defaults unless overridden
@@ -131,6 +72,7 @@ class NivaPolicy(Policy):
                                       constraints=cfg.sample_constraints if constraints is None else _flag(constraints),
                                       safety_gap=float(cfg.sample_safety_gap if safety_gap is None else safety_gap),
                                       road_guard=cfg.sample_road_guard if road_guard is None else _flag(road_guard),
+                                      rest_speed=float(cfg.sample_rest_speed if rest_speed is None else rest_speed),
                                       noise_scale=float(cfg.sample_temperature if noise_scale is None else noise_scale))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
@@ -216,7 +158,7 @@ class NivaPolicy(Policy):
         out = {**super().describe(), "checkpoint": self.checkpoint, "device": str(self.device), "noise": opt.noise,
                "cached": opt.cached, "rows_per_call": opt.rows_per_call, "noise_scale": opt.noise_scale,
                "constraints": opt.constraints, "safety_gap": opt.safety_gap,
-               "road_guard": opt.road_guard, "action_space": cfg.action_space,
+               "road_guard": opt.road_guard, "rest_speed": opt.rest_speed, "action_space": cfg.action_space,
                "intention_prior": cfg.intention_prior,
                "n_map": opt.n_map or cfg.n_map, "n_agent": opt.n_agent or cfg.n_agent}
         if self.intention:

@@ -6,8 +6,8 @@ The runner (``niva.sim.runner.simulate_batch``) owns the 10 Hz loop. A policy ne
    seed per scenario (``batch.seeds`` as given by the runner). Draw every random number of scenario ``b`` from a
    generator seeded with ``seeds[b]`` (e.g. ``np.random.default_rng(seeds[b])`` or a ``torch.Generator``), in
    shapes that depend on that scenario alone (its own agent count ``batch.num_agents(b)``, never the padded ``N``),
-   so the rollouts do not depend on batching or workers. Keep anything you like in ``state`` (a key/value cache, style and
-   intention draws, noise vectors, tensors on a GPU).
+   so the rollouts do not depend on batching or workers. Keep anything you like in ``state`` (a key/value cache,
+   style and intention draws, noise vectors, tensors on a GPU).
 2. ``step(state, t, obs) -> (next_xyzh, state)`` for t = 0..79: ``obs.past`` holds steps 0..10+t of every agent's
    simulation (the history, then the policy's own earlier outputs fed back by the runner); ``obs.signal_state``
    the traffic-signal states of the step being simulated (absolute step 11+t) where the data has them. Return the
@@ -36,10 +36,6 @@ class StepObservation:
     past: np.ndarray  # float32 [B, R, N, 11 + t, 4], read-only: history + simulated steps before t
     past_valid: np.ndarray  # bool [B, N, 11 + t], read-only: history validity, then True (simulated steps)
     signal_state: tuple[np.ndarray | None, ...]  # per scenario int8 [L] at step 11 + t, None if not in the data
-
-    @property
-    def absolute_step(self) -> int:
-        return self.past.shape[3]
 
 
 class Policy(ABC):

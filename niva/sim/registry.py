@@ -1,19 +1,17 @@
 """Policy registry: ``get_policy(name, **kwargs)`` and ``available_policies()``.
 
 Entries are ``"module:Class"`` strings, imported only when the policy is built, so listing policies never imports
-PyTorch or a model. A policy whose module is absent (e.g. NIVA before its sampler exists) is registered but not
-available; ``register_policy`` lets other packages add theirs.
+PyTorch or a model; ``register_policy`` lets other packages add theirs.
 """
 
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import inspect
 from typing import Any
 
-from niva.sim.policy import Policy
 from niva.errors import NivaError
+from niva.sim.policy import Policy
 
 _REGISTRY: dict[str, str] = {
     "constant-velocity": "niva.sim.baselines:ConstantVelocityPolicy",
@@ -37,20 +35,9 @@ def register_policy(name: str, target: str) -> None:
     _REGISTRY[name] = target
 
 
-def registered_policies() -> list[str]:
-    return list(_REGISTRY)
-
-
-def _module_exists(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:
-        return False
-
-
 def available_policies() -> list[str]:
-    """Registered policies whose module exists (import is deferred until :func:`get_policy`)."""
-    return [name for name, target in _REGISTRY.items() if _module_exists(target.split(":")[0])]
+    """Every registered policy, in registration order (nothing is imported until :func:`get_policy`)."""
+    return list(_REGISTRY)
 
 
 def get_policy(name: str, **kwargs: Any) -> Policy:
@@ -58,8 +45,6 @@ def get_policy(name: str, **kwargs: Any) -> Policy:
     if name not in _REGISTRY:
         raise UnknownPolicyError(f"unknown policy {name!r}; available: {', '.join(available_policies())}")
     module_name, class_name = _REGISTRY[name].split(":")
-    if not _module_exists(module_name):
-        raise UnknownPolicyError(f"policy {name!r} is registered but its module {module_name} does not exist yet")
     cls = getattr(importlib.import_module(module_name), class_name)
     kwargs = {k: v for k, v in kwargs.items() if v is not None}
     params = inspect.signature(cls.__init__).parameters
@@ -67,7 +52,8 @@ def get_policy(name: str, **kwargs: Any) -> Policy:
     unknown = [k for k in kwargs if k not in params] if not takes_any else []
     if unknown:
         accepted = [p for p in params if p not in ("self",)]
-        raise TypeError(f"policy {name!r} does not take {', '.join(unknown)} (it takes: {', '.join(accepted) or 'nothing'})")
+        raise TypeError(f"policy {name!r} does not take {', '.join(unknown)} "
+                        f"(it takes: {', '.join(accepted) or 'nothing'})")
     policy = cls(**kwargs)
     if not isinstance(policy, Policy):
         raise TypeError(f"{_REGISTRY[name]} is not a niva.sim.policy.Policy")

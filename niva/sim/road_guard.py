@@ -8,11 +8,12 @@ own (README "Levers"); it is on in the CPU profile, and ``--road-guard false`` g
 
 The rule, per kinematic agent (vehicles, cyclists) and step: the signed distance of the box's most off-road corner
 to the road edges (negative = on the road; WOMD road edges have the road on their left, as the official
-``distance_to_road_edge``) is computed for the sampled step. Where it exceeds ``max(distance now, 0) + tolerance``
+``distance_to_road_edge``) is computed for the sampled step. Where it exceeds ``max(distance now, 0)``
 the step is replaced by the cheapest of a small grid of alternatives (heading change nudged by up to 0.25 rad, then
 the step shortened, then standing still) that keeps the box no further off the road than it is; if none does, by
-the one that leaves it least far off. Road edges are the scene's road-edge map tokens (the nearest
-``max_map_tokens`` of the scene), and the distance is a 2D check on the model's own map tokens, not the metric: ``niva.wosac.fast.map_features.distance_to_road_edge``
+the one that leaves it least far off. Road edges are the whole map's road-edge polylines where the caller hands
+them (``NivaPolicy`` does, :func:`scene_edge_segments`), else the scene's road-edge map tokens (the nearest
+``max_map_tokens``); the distance is a 2D check, not the metric: ``niva.wosac.fast.map_features.distance_to_road_edge``
 is the exact port of the official feature (z-aware segment choice, the full map), a layer above and 50x the work
 per step; here only the side rule at vertices is shared with it.
 """
@@ -26,10 +27,15 @@ import torch
 from niva.data.features import MAP_COORD_SCALE, NivaBatch, road_edge_token_mask
 from niva.model.actions import actions_to_world
 
-# heading nudges (rad) and step scales tried; cost |nudge| / 0.03 + 4 (1 - scale), standing still last
+# heading nudges (rad) and step scales tried; cost |nudge| / 0.03 + 40 (1 - scale), standing still last: any nudge
+# of the grid is cheaper than any shortening (steering along the edge keeps the agent's speed; shortening a step
+# also lowers the kinematic speed it carries on with - measured: vehicles 0.1 m/s faster, minADE -0.07 m)
 _NUDGES = (0.0, 0.03, -0.03, 0.06, -0.06, 0.12, -0.12, 0.25, -0.25)
 _SCALES = (1.0, 0.7, 0.4, 0.0)
-TOLERANCE = 0.05  # m: tracker-scale slack before the rule acts
+# m: margin of the cheap pre-check (which agents are near enough an edge to check their box). Never slack in the
+# rule itself: a slack of even 5 cm per step ratchets - each step may go that much further off than the last -
+# and measured, it let 17 % of the vehicle rollouts creep off the road by a median 0.17 m.
+REACH_MARGIN = 0.05
 NEAREST_SEGMENTS = 16  # road-edge segments (~1 m each) kept per agent and step: they cover its box and its step
 
 
@@ -200,20 +206,20 @@ def _with_step(action: torch.Tensor, dh: torch.Tensor, scale: torch.Tensor) -> t
 
 
 def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tensor, apply: torch.Tensor,
-                 segs, tolerance: float = TOLERANCE) -> torch.Tensor:
+                 segs) -> torch.Tensor:
     """The actions [R,N,4] with every ``apply`` [R,N] agent's step that would take its box further off the road
     replaced by the cheapest alternative that does not (see the module doc). ``segs``: :func:`road_edge_segments`
     rows matching ``last_pose`` [R,N,4].
 
     Cost: one centre-to-edge distance per agent; the box corners are only checked for agents whose centre is within
-    reach of an edge this step (half the box diagonal + the step + the tolerance)."""
+    reach of an edge this step (half the box diagonal + the step + ``REACH_MARGIN``)."""
     if not bool(apply.any()) or not bool(segs.valid.any()):
         return action
     size = size[..., :2]
     R, N = apply.shape
     local = nearest_segments(last_pose[..., :2], segs, NEAREST_SEGMENTS)  # rows R*N
     centre = signed_edge_distance(last_pose[..., :2].reshape(-1, 1, 2), local).reshape(R, N)
-    reach = 0.5 * size.norm(dim=-1) + action[..., :2].norm(dim=-1) + tolerance
+    reach = 0.5 * size.norm(dim=-1) + action[..., :2].norm(dim=-1) + REACH_MARGIN
     near = apply & (centre.abs() <= reach)
     if not bool(near.any()):
         return action
@@ -222,7 +228,7 @@ def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tens
     a, lp, sz = action[r, n], last_pose[r, n], size[r, n]  # [F,4], [F,4], [F,2]
     both = torch.stack([lp, actions_to_world(lp, a)], dim=1)  # [F,2,4]
     d = _box_offroad(both, sz[:, None].expand(-1, 2, -1), rows)  # [F,2]
-    allowed = d[:, 0].clamp(min=0.0) + tolerance
+    allowed = d[:, 0].clamp(min=0.0)  # on the road: stay on it; off it: no further off
     bad = d[:, 1] > allowed
     if not bool(bad.any()):
         return action
@@ -230,7 +236,7 @@ def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tens
     nudges = torch.tensor(_NUDGES, device=action.device, dtype=action.dtype)
     scales = torch.tensor(_SCALES, device=action.device, dtype=action.dtype)
     nud, sca = (g.reshape(-1) for g in torch.meshgrid(nudges, scales, indexing="ij"))  # [C]
-    cost = nud.abs() / 0.03 + (1.0 - sca) * 4.0
+    cost = nud.abs() / 0.03 + (1.0 - sca) * 40.0
     dh = torch.cat([a[f][:, None, 3] + nud, torch.zeros_like(a[f][:, None, 3])], dim=1)  # + standing still
     cost = torch.cat([cost, cost.new_full((1,), 100.0)])
     cand = _with_step(a[f][:, None], dh, torch.cat([sca, sca.new_zeros(1)]))  # [F',C+1,4]

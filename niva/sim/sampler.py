@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from niva.data.features import NivaBatch, nearest_leader, take_agents
+from niva.data.scenario import AgentType
 from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, world_to_actions
 from niva.sim.road_guard import EdgeSegments, keep_on_road, road_edge_segments
 
@@ -67,6 +68,9 @@ class SamplerOptions:
     # vehicles' / cyclists' steps never take their box further off the road than it is (niva.sim.road_guard); a
     # rule on top of the learned model like the safety gap, off = the model alone.
     road_guard: bool = False
+    # a pedestrian whose expected step (the model's mean, before noise) is slower than this many m/s stands still
+    # instead of taking the noisy sample; 0 = off (the model alone). A rule like the two above: see `_hold_at_rest`.
+    rest_speed: float = 0.0
     # Scene-rollout rows per network call (None = all B*R rows at once). On a GPU one call is fastest; on a CPU the
     # map attention of 32 rollouts x N agents x n_map neighbours spills the caches and smaller chunks are faster
     # (see `auto_rows_per_call`). Chunking never changes the result beyond float round-off.
@@ -142,23 +146,25 @@ def draw_factors(model, agent_counts: list[int], n_pad: int, seeds: list[int] | 
     the caller's :class:`Controls`. ``log_prior`` [B,N,K]: a per-agent intention prior (the conditional prior);
     None draws every agent from the global ``pi``."""
     cfg = model.cfg
-    R, T, O, Sb = options.num_rollouts, options.num_steps, cfg.action_dim, cfg.style_dim
+    R, T, Da, Sb = options.num_rollouts, options.num_steps, cfg.action_dim, cfg.style_dim
     log_pi = model.intention_prior().detach().float().cpu()
     zs, bs, nus = [], [], []
     for i, (n, seed) in enumerate(zip(agent_counts, seeds)):
         g = torch.Generator().manual_seed(int(seed) & ((1 << 63) - 1))
         if log_prior is None:
-            z = torch.multinomial(log_pi.exp(), R * max(n, 1), replacement=True, generator=g).reshape(R, max(n, 1))[:, :n]
+            z = torch.multinomial(log_pi.exp(), R * max(n, 1), replacement=True,
+                                  generator=g).reshape(R, max(n, 1))[:, :n]
         else:
             probs = log_prior[i, :max(n, 1)].detach().float().cpu().exp()
             z = torch.multinomial(probs, R, replacement=True, generator=g).T[:, :n]
         b = torch.randn(R, n, Sb, generator=g)
-        nu = torch.randn(R, n, O, generator=g) if options.noise == "fixed" else torch.randn(R, T, n, O, generator=g)
+        nu = torch.randn(R, n, Da, generator=g) if options.noise == "fixed" else torch.randn(R, T, n, Da, generator=g)
         pad = n_pad - n
         zs.append(torch.nn.functional.pad(z, (0, pad)))
         bs.append(torch.nn.functional.pad(b, (0, 0, 0, pad)))
         nus.append(torch.nn.functional.pad(nu, (0, 0, 0, pad)))
-    draws = Draws(torch.stack(zs).to(device), torch.stack(bs).to(device), torch.stack(nus).to(device) * options.noise_scale)
+    draws = Draws(torch.stack(zs).to(device), torch.stack(bs).to(device),
+                  torch.stack(nus).to(device) * options.noise_scale)
     if controls is not None:
         draws = apply_controls(draws, controls)
     return draws
@@ -175,12 +181,14 @@ def apply_controls(draws: Draws, controls: Controls) -> Draws:
     if controls.intention is not None:
         want = _per_rollout(torch.as_tensor(controls.intention, device=z.device).long(), R, 2)
         if want.shape != z.shape:
-            raise ValueError(f"Controls.intention: expected [B, N] or [B, R, N] = {tuple(z.shape)}, got {tuple(want.shape)}")
+            raise ValueError(f"Controls.intention: expected [B, N] or [B, R, N] = {tuple(z.shape)}, "
+                             f"got {tuple(want.shape)}")
         z = torch.where(want >= 0, want, z)
     if controls.style is not None:
         style = _per_rollout(torch.as_tensor(controls.style, device=b.device, dtype=b.dtype), R, 3)
         if style.shape != b.shape:
-            raise ValueError(f"Controls.style: expected [B, N, Sb] or [B, R, N, Sb] = {tuple(b.shape)}, got {tuple(style.shape)}")
+            raise ValueError(f"Controls.style: expected [B, N, Sb] or [B, R, N, Sb] = {tuple(b.shape)}, "
+                             f"got {tuple(style.shape)}")
         mask = controls.style_mask
         mask = torch.ones(style.shape[:-1], dtype=torch.bool, device=b.device) if mask is None else _per_rollout(
             torch.as_tensor(mask, device=b.device).bool(), R, 2)
@@ -196,7 +204,7 @@ class SamplerState:
     """Everything between two steps (rows = scene-major B*R). Treat as opaque outside this module."""
 
     batch: NivaBatch  # repeated history batch (B*R rows); pose/valid grow in the non-cached mode
-    ctx: object  # niva.model.niva.SceneContext (rows B*R), signal rows updated as steps arrive
+    ctx: object  # niva.model.niva.SceneContext (rows B*R), a new one when the harness's signal states change
     sig_state: torch.Tensor  # [B*R, Ts, L] the signal states in use (logged, or held past the data)
     sig_ok: torch.Tensor  # [B*R, L] lanes with a usable stop point (as features.scene_features decides)
     draws: Draws
@@ -253,6 +261,13 @@ def _rows(obj, sl: slice):
         v = getattr(obj, f.name)
         out[f.name] = v[sl] if isinstance(v, torch.Tensor) else (v[sl] if isinstance(v, list) else v)
     return dataclasses.replace(obj, **out)
+
+
+def _held_from(x: torch.Tensor, t: int, value: torch.Tensor) -> torch.Tensor:
+    """A copy of ``x`` [BR, T, ...] with every step from ``t`` on set to ``value`` [BR, ...]."""
+    out = x.clone()
+    out[:, t:] = value[:, None].to(x.dtype)
+    return out
 
 
 def _cat_preds(preds):
@@ -316,7 +331,8 @@ class ClosedLoopSampler:
         sig_ok = batch.sig_valid.any(1) | (batch.sig_pose.abs().sum(-1) > 0)  # lanes features kept (stop point set)
         full = dataclasses.replace(hist, sig_state=sig_state, sig_valid=(sig_state > 0) & sig_ok[:, None])
         ctx = model.encode_context(full)  # once per scenario, then shared by its R rollouts
-        ctx = dataclasses.replace(ctx, **{f.name: _repeat_rows(getattr(ctx, f.name), R) for f in dataclasses.fields(ctx)})
+        ctx = dataclasses.replace(ctx, **{f.name: _repeat_rows(getattr(ctx, f.name), R)
+                                          for f in dataclasses.fields(ctx)})
         rep = hist.repeat(R)
         simulated = _repeat_rows(batch.agent_mask & batch.valid[:, :, Th - 1], R)
         z = draws.intention.reshape(B * R, N)
@@ -336,15 +352,16 @@ class ClosedLoopSampler:
             preds.append(p)
         pred = _cat_preds(preds)
         if conditioning is not None:
-            conditioning = Conditioning(_repeat_rows(conditioning.pose.to(dev), R), _repeat_rows(conditioning.mask.to(dev), R))
+            conditioning = Conditioning(_repeat_rows(conditioning.pose.to(dev), R),
+                                        _repeat_rows(conditioning.mask.to(dev), R))
         last_dx = None
         if model.kinematic_space:
             last_action, _ = world_to_actions(rep.pose[:, :, Th - 2 : Th], rep.valid[:, :, Th - 2 : Th])
             last_dx = last_action[:, :, 1, 0]  # 0 for an agent first seen at "now": it starts from standstill
         return SamplerState(
             batch=rep, ctx=ctx, sig_state=_repeat_rows(sig_state, R), sig_ok=_repeat_rows(sig_ok, R), draws=draws,
-            pred=pred, caches=caches, chunks=chunks, last_pose=rep.pose[:, :, Th - 1], simulated=simulated, k=0, B=B, R=R,
-            conditioning=conditioning, history_len=Th, last_dx=last_dx,
+            pred=pred, caches=caches, chunks=chunks, last_pose=rep.pose[:, :, Th - 1], simulated=simulated, k=0,
+            B=B, R=R, conditioning=conditioning, history_len=Th, last_dx=last_dx,
             agent_order=None if order is None else _repeat_rows(order, R), full_pose=full_pose, full_draws=full_draws,
             full_simulated=_repeat_rows(full_sim, R),
         )
@@ -375,6 +392,8 @@ class ClosedLoopSampler:
         types = state.batch.agent_type
         # the kinematic space always has the motion constraints; the paper's displacements only on request
         action = model.decode_action(o, types, state.last_dx, constrain=model.kinematic_space or opt.constraints)
+        if opt.rest_speed > 0:
+            action = self._hold_at_rest(pred, types, action)
         if model.kinematic_space and opt.safety_gap > 0:
             action = self._keep_gap(state, action)
         if opt.road_guard:
@@ -399,7 +418,7 @@ class ClosedLoopSampler:
         pose = torch.where(state.simulated[..., None], pose, state.last_pose)
         t = state.history_len + k  # absolute step just emitted
         if signal_state is not None:
-            self._set_signals(state, t, torch.as_tensor(signal_state, device=pose.device))
+            state = self._set_signals(state, t, torch.as_tensor(signal_state, device=pose.device))
         next_pred, caches, batch = state.pred, state.caches, state.batch
         if predict_next and k + 1 < opt.num_steps:
             valid = state.simulated
@@ -428,6 +447,21 @@ class ClosedLoopSampler:
                                     full_pose=full_pose, last_dx=last_dx)
         return full_pose.reshape(B, R, -1, 4), state
 
+    def _hold_at_rest(self, pred, types: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Pedestrians whose expected step is slower than ``rest_speed`` stand still (heading kept).
+
+        Why: one unimodal Gaussian step averages "wait" and "walk", so a waiting pedestrian's sampled step has
+        walking-scale noise; fed back as its own history, that noise reads as walking and compounds (measured: 84 %
+        of the rollouts of pedestrians that stand still in the history and the log end more than 1 m away). The
+        model's mean alone never starts them either, so with this rule a standing pedestrian stays standing until
+        the model expects it to walk. Pedestrians only: the kinematic space's gradual starts from standstill (speed
+        grows by about 0.02 m per step) would be held for ever."""
+        model = self.model
+        mean = model.emission.mean(pred.mu).float() * model.observation_scale(types)  # a pedestrian's step as it is
+        slow = mean[..., :2].norm(dim=-1) < self.options.rest_speed * model.cfg.dt
+        at_rest = (types == AgentType.PEDESTRIAN) & slow
+        return torch.where(at_rest[..., None], torch.zeros_like(action), action)
+
     def _keep_gap(self, state: SamplerState, action: torch.Tensor) -> torch.Tensor:
         """Cap kinematic agents' longitudinal steps so the bumper gap to their leader stays >= ``safety_gap``."""
         has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size)
@@ -435,21 +469,22 @@ class ClosedLoopSampler:
         apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
         return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, self.options.safety_gap)
 
-    def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> None:
-        """Overwrite signal rows t.. (held until the next update) with the harness's states [B, L] of step t."""
+    def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> SamplerState:
+        """``state`` with signal rows t.. (held until the next update) set to the harness's states [B, L] of step t:
+        new signal tensors, a new context and caches on it (nothing of ``state`` is written)."""
         s = _repeat_rows(signal_state.long(), state.R)
         L = state.sig_state.shape[2]
         if s.shape != (state.sig_state.shape[0], L):
             raise ValueError(f"signal_state: expected [B, L={L}], got {tuple(signal_state.shape)}")
         if torch.equal(state.sig_state[:, t], s):
-            return
-        state.sig_state[:, t:] = s[:, None]
-        emb = self.model.signal_encoder(s)  # [BR, L, D]
-        ctx = state.ctx
-        ctx.sig_emb[:, t:] = emb[:, None].to(ctx.sig_emb.dtype)
-        ctx.sig_valid[:, t:] = ((s > 0) & state.sig_ok)[:, None]
-        if ctx.sig_state is not None and ctx.sig_state is not state.sig_state:
-            ctx.sig_state[:, t:] = s[:, None]
+            return state
+        sig_state = _held_from(state.sig_state, t, s)
+        ctx = dataclasses.replace(state.ctx, sig_state=sig_state,
+                                  sig_emb=_held_from(state.ctx.sig_emb, t, self.model.signal_encoder(s)),
+                                  sig_valid=_held_from(state.ctx.sig_valid, t, (s > 0) & state.sig_ok))
+        caches = None if state.caches is None else [
+            self.model.with_context(cache, _rows(ctx, sl)) for sl, cache in zip(state.chunks, state.caches)]
+        return dataclasses.replace(state, sig_state=sig_state, ctx=ctx, caches=caches)
 
     # ------------------------------------------------------------------------------------------ whole run
     @torch.no_grad()

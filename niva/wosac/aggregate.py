@@ -95,6 +95,15 @@ def bucket_values(config, field_means: Mapping[str, float]) -> dict[str, float]:
     return dict(zip(BUCKET_NAMES, buckets_from_means(config, vec).tolist()))
 
 
+def scenario_buckets(config, records: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
+    """``scenario_id -> {bucket: value}`` from each scenario's own metrics. Every bucket is linear in the field
+    means, so the mean of these over scenarios is :func:`bucket_values` of the dataset means (what paired
+    per-scenario statistics need)."""
+    values = buckets_from_means(config, field_matrix(records))
+    return {str(r["scenario_id"]): dict(zip(BUCKET_NAMES, row.tolist(), strict=True))
+            for r, row in zip(records, values, strict=True)}
+
+
 def bootstrap_resample_means(matrix: np.ndarray, n_resamples: int = 1000, seed: int = 0) -> np.ndarray:
     """[n_resamples, n_fields] means of scenario resamples drawn with replacement (seeded, reproducible)."""
     n = matrix.shape[0]

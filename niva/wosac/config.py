@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from google.protobuf import text_format
+
 from niva.errors import NivaError
 
 # Challenge year -> file name inside waymo_open_dataset/wdl_limited/sim_agents_metrics/.

@@ -17,8 +17,9 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from niva.wosac import published
 from niva.atomic import atomic_write_text
+from niva.tex import tex_escape
+from niva.wosac import published
 
 PUBLISHED_HEADING = "Published WOMD test-split figures (Lu et al.), not our results"
 OURS_HEADING = "Our runs"
@@ -149,13 +150,6 @@ def render_markdown(ours: Sequence[Mapping[str, Any]], refs: Sequence[Mapping[st
     return "\n".join(out) + "\n"
 
 
-def _tex_escape(text: str) -> str:
-    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#"),
-                 ("$", r"\$"), ("{", r"\{"), ("}", r"\}")):
-        text = text.replace(a, b)
-    return text
-
-
 def render_latex(ours: Sequence[Mapping[str, Any]], refs: Sequence[Mapping[str, Any]]) -> str:
     labels = [label for label, _ in METRIC_COLUMNS]
     ncol = 1 + len(labels) + 2
@@ -167,13 +161,13 @@ def render_latex(ours: Sequence[Mapping[str, Any]], refs: Sequence[Mapping[str, 
         rf"\multicolumn{{{ncol}}}{{l}}{{\emph{{{OURS_HEADING} (95\,\% bootstrap CI in the .md/.csv)}}}} \\",
     ]
     for r in ours:
-        cells = [_tex_escape(str(r["model"]))] + [_num(r[label]) for label in labels]
-        cells += [_tex_escape(_params(r["#params"])), _num(r["ms/scenario"], 1)]
+        cells = [tex_escape(str(r["model"]))] + [_num(r[label]) for label in labels]
+        cells += [tex_escape(_params(r["#params"])), _num(r["ms/scenario"], 1)]
         lines.append(" & ".join(cells) + r" \\")
-    lines += [r"\midrule", rf"\multicolumn{{{ncol}}}{{l}}{{\emph{{{_tex_escape(PUBLISHED_HEADING)}}}}} \\"]
+    lines += [r"\midrule", rf"\multicolumn{{{ncol}}}{{l}}{{\emph{{{tex_escape(PUBLISHED_HEADING)}}}}} \\"]
     for r in refs:
-        cells = [_tex_escape(str(r["model"]))] + [_num(r[label]) for label in labels]
-        cells += [_tex_escape(_params(r["#params"])), _num(r["ms/scenario"], 1)]
+        cells = [tex_escape(str(r["model"]))] + [_num(r[label]) for label in labels]
+        cells += [tex_escape(_params(r["#params"])), _num(r["ms/scenario"], 1)]
         lines.append(" & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"

@@ -19,9 +19,9 @@ import time
 from concurrent.futures import Future
 from typing import Any
 
-from niva.wosac.aggregate import METRIC_FIELDS
 from niva.errors import NivaError
 from niva.procs import watch_parent
+from niva.wosac.aggregate import METRIC_FIELDS
 
 TL_GUARD_NO_LANES = "no surface-street lanes"
 TL_GUARD_NO_SIGNALS = "no traffic-signal states"

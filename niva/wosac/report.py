@@ -12,34 +12,21 @@ import datetime as _dt
 import json
 import math
 import os
-import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from niva.wosac.aggregate import BUCKET_NAMES, METRIC_FIELDS, summarize
 from niva.atomic import atomic_write_text, atomic_write_with
+from niva.git_state import git_state
+from niva.wosac.aggregate import BUCKET_NAMES, METRIC_FIELDS, summarize
 from niva.wosac.config import config_label, load_metrics_config, resolve_config_path
 
 _LIST_LIMIT = 50  # scenario ids listed per category in metrics.json (the counts are always complete)
 
 
-def git_commit(start: str | os.PathLike | None = None) -> str | None:
-    """The HEAD commit of the repository holding this package (``+dirty`` when the tree has changes)."""
-    where = Path(start) if start else Path(__file__).resolve().parent
-    try:
-        sha = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return sha + ("+dirty" if dirty else "")
-
-
 def read_rollout_timing(rollouts_dir: str | os.PathLike, scenario_ids: Sequence[str] | None = None) -> float | None:
     """Mean policy milliseconds per scenario over ``scenario_ids``, from the runner's ``_timing.jsonl``."""
-    from niva.sim.runner import read_timing
+    from niva.wosac.rollout_folder import read_timing
 
     timing = read_timing(rollouts_dir)
     ids = scenario_ids if scenario_ids is not None else list(timing)
@@ -49,7 +36,7 @@ def read_rollout_timing(rollouts_dir: str | os.PathLike, scenario_ids: Sequence[
 
 def read_run_manifest(rollouts_dir: str | os.PathLike) -> dict[str, Any]:
     """The runner's ``_run.json`` (policy, its settings, seed, rollouts), or {} for rollouts made elsewhere."""
-    from niva.sim.runner import RUN_FILE
+    from niva.wosac.rollout_folder import RUN_FILE
 
     path = Path(rollouts_dir) / RUN_FILE
     try:
@@ -92,7 +79,7 @@ def build_metrics(
         "data": [str(d) for d in data] if isinstance(data, (list, tuple)) else str(data),
         "rollouts": str(rollouts_dir),
         "engine": result.engine,
-        "git_commit": git_commit(),
+        "git_commit": git_state().label,
         "ms_per_scenario": {
             "rollout": read_rollout_timing(rollouts_dir, scored_ids),
             "scoring": 1000.0 * sum(score_s) / len(score_s) if score_s else None,

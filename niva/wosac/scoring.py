@@ -38,8 +38,8 @@ import warnings
 import zlib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, wait
-from contextlib import contextmanager
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -227,9 +227,9 @@ def rollout_files(rollouts_dir: Path) -> dict[str, Path]:
 
 # ------------------------------------------------------------------------------------------------------ driver
 def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
+    from niva.progress import progress_bar
 
-    return tqdm(total=total, desc=desc, unit="scen", disable=not enabled, dynamic_ncols=True)
+    return progress_bar(total=total, desc=desc, unit="scen", disable=not enabled, dynamic_ncols=True)
 
 
 @contextmanager
@@ -586,7 +586,7 @@ def score_dataset(
 
     parity = None
     if engine == "both":
-        from niva.wosac.fast.parity import compare  # the fast engine's tolerances (tests/test_fast_parity.py)
+        from niva.wosac.fast.parity import compare  # the fast engine's tolerances (tests/wosac/test_fast_parity.py)
 
         verdict = compare(by_engine["official"], by_engine["fast"])
         parity = {

@@ -21,10 +21,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from niva.wosac.submission import (
-    PROTOBUF_LIMIT_BYTES, SHARD_NAME, SERVER_SHARD_NAME, SUBMISSION_ROLLOUTS, Problem, check_scenario_rollouts,
-    human_bytes, iter_archive_members, metadata_from_proto, metadata_problems, parse_shard,
+from niva.wosac.submission import SUBMISSION_ROLLOUTS, Problem, check_scenario_rollouts
+from niva.wosac.submission_archive import (
+    PROTOBUF_LIMIT_BYTES,
+    SERVER_SHARD_NAME,
+    SHARD_NAME,
+    human_bytes,
+    iter_archive_members,
+    parse_shard,
 )
+from niva.wosac.submission_metadata import metadata_from_proto, metadata_problems
 
 _GZIP_MAGIC = b"\x1f\x8b"
 REPACKAGE = "re-run `niva package --rollouts DIR --out ARCHIVE --metadata configs/submission.yaml`"
@@ -80,15 +86,16 @@ class ValidationReport:
 def _expected_sim_agents(data: str | os.PathLike | Iterable[str | os.PathLike], progress: bool,
                          max_scenarios: int | None = None):
     """scenario_id -> (sim agent ids, a skeleton Scenario for the official check: ids + validity only)."""
-    from tqdm import tqdm
     from waymo_open_dataset.protos import scenario_pb2
 
+    from niva.data.scenario import CURRENT_TIME_INDEX
     from niva.data.womd import read_scenarios
-    from niva.wosac.submission import CURRENT_TIME_INDEX, sim_agent_ids
+    from niva.progress import progress_bar
+    from niva.wosac.submission import sim_agent_ids
 
     out: dict[str, tuple[list[int], Any]] = {}
     dupes: list[str] = []
-    for sc in tqdm(read_scenarios(data), desc="read test data", unit="scenario", disable=not progress):
+    for sc in progress_bar(read_scenarios(data), desc="read test data", unit="scenario", disable=not progress):
         if max_scenarios is not None and len(out) >= max_scenarios:
             break
         skeleton = scenario_pb2.Scenario(scenario_id=sc.scenario_id, sdc_track_index=sc.sdc_track_index)
@@ -110,9 +117,9 @@ def validate_archive(archive: str | os.PathLike, data: str | os.PathLike | Itera
     ``max_scenarios``: expect only the first N scenarios of ``data`` (a partial dry run, never an upload).
     """
     from google.protobuf.message import DecodeError
-    from tqdm import tqdm
-
     from waymo_open_dataset.utils.sim_agents import submission_specs
+
+    from niva.progress import progress_bar
 
     archive = Path(archive)
     report = ValidationReport(archive=archive)
@@ -140,7 +147,7 @@ def validate_archive(archive: str | os.PathLike, data: str | os.PathLike | Itera
     shard_names: list[str] = []
     first_meta: dict[str, Any] | None = None
     first_shard = ""
-    bar = tqdm(desc="validate", unit="scenario", total=report.num_expected_scenarios, disable=not progress)
+    bar = progress_bar(desc="validate", unit="scenario", total=report.num_expected_scenarios, disable=not progress)
     try:
         for member, fobj in iter_archive_members(archive):
             where = f"shard {member.name}"
@@ -257,8 +264,8 @@ def _check_numbering(names: list[str], report: ValidationReport) -> None:
     for stem, items in groups.items():
         totals = {total for _, total, _ in items}
         if len(totals) > 1:
-            report.problems.append(Problem("shard_numbering", stem, f"shards disagree on the shard count {sorted(totals)}",
-                                           REPACKAGE))
+            report.problems.append(Problem("shard_numbering", stem,
+                                           f"shards disagree on the shard count {sorted(totals)}", REPACKAGE))
             continue
         total = totals.pop()
         indices = Counter(i for i, _, _ in items)

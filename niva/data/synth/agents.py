@@ -7,7 +7,7 @@ gap acceptance), plus independent per-agent noise so that no parameter is a dete
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -35,9 +35,6 @@ class Behaviour:
     stop_dwell: float  # s at a stop sign
     lateral_accel: float  # m/s^2 comfortable in curves
     lane_change_time: float  # s
-
-    def as_row(self) -> dict:
-        return asdict(self)
 
 
 def _noisy(rng: np.random.Generator, base: float, style: float, gain: float, noise: float) -> float:

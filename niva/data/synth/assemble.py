@@ -13,13 +13,13 @@ import hashlib
 import numpy as np
 from waymo_open_dataset.protos import scenario_pb2
 
+from niva.data.scenario import CURRENT_TIME_INDEX
 from niva.data.synth import agents as ag
 from niva.data.synth import geometry as geo
 from niva.data.synth import roadnet as rn
 from niva.data.synth.traffic import Agent
 
 NUM_STEPS = 91
-CURRENT_INDEX = 10
 MPS_TO_MPH = 2.2369362920544
 
 
@@ -131,7 +131,7 @@ def build_signals(scenario: scenario_pb2.Scenario, net: rn.RoadNetwork, frame: W
         dms = scenario.dynamic_map_states.add()
         if net.signals is None:
             continue
-        states = net.signals.states_at(step * 0.1 - CURRENT_INDEX * 0.0)
+        states = net.signals.states_at(step * 0.1)
         for lid in net.signal_lanes:
             ls = dms.lane_states.add()
             ls.lane = lid
@@ -143,9 +143,9 @@ def build_signals(scenario: scenario_pb2.Scenario, net: rn.RoadNetwork, frame: W
 
 def _choose_tracks_to_predict(rng, valid: np.ndarray, speed: np.ndarray, types: np.ndarray, sdc: int) -> list[int]:
     n = len(valid)
-    good = [i for i in range(n) if i != sdc and valid[i, CURRENT_INDEX] and valid[i].mean() > 0.85]
+    good = [i for i in range(n) if i != sdc and valid[i, CURRENT_TIME_INDEX] and valid[i].mean() > 0.85]
     if not good:
-        good = [i for i in range(n) if i != sdc and valid[i, CURRENT_INDEX]]
+        good = [i for i in range(n) if i != sdc and valid[i, CURRENT_TIME_INDEX]]
     moving = np.array([speed[i][valid[i]].max(initial=0.0) > 1.0 for i in good], dtype=float)
     w = np.array([{ag.VEHICLE: 1.0, ag.CYCLIST: 1.5, ag.PEDESTRIAN: 1.0}[types[i]] for i in good]) * (0.3 + moving)
     if not good:
@@ -187,10 +187,11 @@ def assemble(
     if keep and keep[0] is agents[0] and valid[0].all():
         sdc = 0
     elif full:
-        c = np.array([x[:, CURRENT_INDEX][valid[:, CURRENT_INDEX]].mean(), y[:, CURRENT_INDEX][valid[:, CURRENT_INDEX]].mean()])
-        sdc = min(full, key=lambda i: np.hypot(x[i, CURRENT_INDEX] - c[0], y[i, CURRENT_INDEX] - c[1]))
+        now = CURRENT_TIME_INDEX
+        c = np.array([x[:, now][valid[:, now]].mean(), y[:, now][valid[:, now]].mean()])
+        sdc = min(full, key=lambda i: np.hypot(x[i, now] - c[0], y[i, now] - c[1]))
     else:
-        veh = [i for i in range(n) if types[i] == ag.VEHICLE and valid[i, CURRENT_INDEX]]
+        veh = [i for i in range(n) if types[i] == ag.VEHICLE and valid[i, CURRENT_TIME_INDEX]]
         sdc = max(veh or range(n), key=lambda i: valid[i].sum())
     ttp = _choose_tracks_to_predict(rng, valid, v, types, sdc)
     # occlusion gaps for a few agents that are neither SDC nor predicted (never at the current step)
@@ -199,7 +200,7 @@ def assemble(
             continue
         t0 = int(rng.integers(0, NUM_STEPS - 8))
         t1 = t0 + int(rng.integers(2, 8))
-        if t0 <= CURRENT_INDEX <= t1:
+        if t0 <= CURRENT_TIME_INDEX <= t1:
             continue
         valid[i, t0:t1] = False
     order = rng.permutation(n)  # WOMD track order carries no meaning
@@ -209,7 +210,7 @@ def assemble(
     scenario = scenario_pb2.Scenario()
     scenario.scenario_id = scenario_id
     scenario.timestamps_seconds.extend([round(0.1 * t, 6) for t in range(NUM_STEPS)])
-    scenario.current_time_index = CURRENT_INDEX
+    scenario.current_time_index = CURRENT_TIME_INDEX
     for old in order:
         a = keep[old]
         tr = scenario.tracks.add()
@@ -286,7 +287,7 @@ def assemble(
             "entry_lane_id": int(lane0) if lane0 in net.lanes else -1,
             "template": net.template,
             "is_sdc": bool(old == sdc),
-            "is_sim_agent": bool(valid[old, CURRENT_INDEX]),
+            "is_sim_agent": bool(valid[old, CURRENT_TIME_INDEX]),
             "is_tracks_to_predict": bool(old in ttp_set),
             "num_valid_steps": int(valid[old].sum()),
         })
@@ -297,7 +298,7 @@ def truncate_to_history(scenario: scenario_pb2.Scenario) -> scenario_pb2.Scenari
     """The test-split view: only the first ``current_time_index + 1`` steps, like WOMD's testing files."""
     out = scenario_pb2.Scenario()
     out.CopyFrom(scenario)
-    keep = CURRENT_INDEX + 1
+    keep = CURRENT_TIME_INDEX + 1
     del out.timestamps_seconds[keep:]
     for tr in out.tracks:
         del tr.states[keep:]

@@ -109,7 +109,7 @@ def build_merge(rng: np.random.Generator, small: bool = False, scale: float = 1.
     i1 = min(n - 40, i0 + int(rng.uniform(45, 75) / geo.LANE_SPACING))
     secs = [ref[: i0 + 1], ref[i0: i1 + 1], ref[i1:]]
     fwd_secs = []
-    for k, sec in enumerate(secs):
+    for sec in secs:
         fwd, _ = _section(net, sec, n_f, 0, width, speed)
         fwd_secs.append(fwd)
     for k in range(2):

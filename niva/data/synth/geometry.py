@@ -120,17 +120,6 @@ def rotation(theta: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def point_segment_distance(points: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Unsigned distance of each point [M, 2] to a polyline [P, 2] (min over its segments)."""
-    a = xy[:-1][None]
-    b = xy[1:][None]
-    p = points[:, None]
-    ab = b - a
-    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    proj = a + ab * t[..., None]
-    return np.linalg.norm(p - proj, axis=-1).min(axis=1)
-
-
 def rectangle(center, heading: float, length: float, width: float) -> np.ndarray:
     """Four corners (counter-clockwise) of an oriented rectangle: crosswalk, speed bump and driveway polygons."""
     c = np.asarray(center, dtype=np.float64)

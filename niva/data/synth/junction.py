@@ -169,7 +169,8 @@ def build_junction(rng: np.random.Generator, kind: str, small: bool = False, sca
                                          geo.line(pts[2], pts[3], 1.0)[1:]]))
             walk = geo.offset(np.stack(pts), -2.5)
         else:
-            pts = np.concatenate([geo.line(far_a, a.point(ta, wa), 1.0), arc[1:-1], geo.line(b.point(tb, -wb), far_b, 1.0)])
+            pts = np.concatenate([geo.line(far_a, a.point(ta, wa), 1.0), arc[1:-1],
+                                  geo.line(b.point(tb, -wb), far_b, 1.0)])
             net.add_edge(pts)
             walk = geo.offset(geo.resample(pts, 1.0), -2.5)
         net.ped_paths.append(geo.resample(walk, 0.5))

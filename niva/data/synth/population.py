@@ -69,7 +69,7 @@ def _lc_plan(net: rn.RoadNetwork, path: routes.Path, intention: str, s0: float, 
 
 
 def _first_connector(net: rn.RoadNetwork, path: routes.Path) -> float | None:
-    for a, b, lid in path.spans:
+    for a, _, lid in path.spans:
         if net.lanes[lid].connector:
             return a
     return None
@@ -179,7 +179,7 @@ def sample_population(net: rn.RoadNetwork, rng: np.random.Generator, num_agents:
             agent.route_kind = "lane"
             agents.append(agent)
             break
-    for k in range(n_ped):
+    for _ in range(n_ped):
         style = float(rng.normal())
         beh = ag.sample_behaviour(rng, ag.PEDESTRIAN, style)
         L, W, H = ag.sample_box(rng, ag.PEDESTRIAN)
@@ -197,7 +197,8 @@ def sample_population(net: rn.RoadNetwork, rng: np.random.Generator, num_agents:
             xy = geo.offset(geo.resample(xy, routes.SPACING), -0.8 + rng.uniform(-0.3, 0.3))  # keep right
             xy = geo.resample(xy, routes.SPACING)
             h = geo.headings(xy)
-            path = routes.Path(xy=xy, heading=h, speed_cap=np.full(len(xy), 50.0), spans=[(0.0, (len(xy) - 1) * 0.5, -1)])
+            path = routes.Path(xy=xy, heading=h, speed_cap=np.full(len(xy), 50.0),
+                               spans=[(0.0, (len(xy) - 1) * 0.5, -1)])
             kerb = None
             if crossing:
                 inside = _inside(dict(net.crosswalks)[cw], xy)

@@ -29,7 +29,7 @@ class Path:
         return (len(self.xy) - 1) * SPACING
 
     def lane_at(self, s: float) -> int:
-        for s0, s1, lid in self.spans:
+        for _, s1, lid in self.spans:
             if s < s1:
                 return lid
         return self.spans[-1][2]

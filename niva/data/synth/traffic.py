@@ -92,7 +92,7 @@ class TrafficSim:
         self.ph = np.zeros((n, pmax))
         self.pcap = np.zeros((n, pmax))
         self.plen = np.zeros(n, dtype=np.int64)
-        for i, a in enumerate(self.agents):
+        for i in range(len(self.agents)):
             self._set_path_row(i)
 
     def _set_path_row(self, i: int) -> None:
@@ -247,7 +247,7 @@ class TrafficSim:
 
     def _release(self, i: int) -> None:
         a = self.agents[i]
-        for s0, s1, cid in a.connectors:
+        for _, s1, cid in a.connectors:
             if cid in a.claims and a.s - a.length / 2 > s1:
                 a.claims.discard(cid)
                 if self.claims.get(cid) == i:
@@ -457,7 +457,7 @@ class TrafficSim:
         return np.where((v <= allowed) | ped, INF, out)
 
     def _spawn(self, step: int, idx_prev: np.ndarray, xy_prev: np.ndarray) -> None:
-        for i, a in enumerate(self.agents):
+        for a in self.agents:
             if a.active or a.done or step < a.spawn_step:
                 continue
             start = a.path.xy[min(len(a.path.xy) - 1, int(a.s / SPACING))]

@@ -186,10 +186,11 @@ def write_dataset(
     todo = [j for j in jobs if not j.complete()]
     done_scen = sum(len(shard_indices(j.count, j.num_shards, j.shard)) for j in jobs if j.complete())
     total = sum(counts[s] for s in shards)
-    from tqdm import tqdm
+    from niva.progress import progress_bar
 
     t0 = time.perf_counter()
-    bar = tqdm(total=total, initial=done_scen, unit="scenario", desc=f"niva synth -> {out}", disable=not progress)
+    bar = progress_bar(total=total, initial=done_scen, unit="scenario", desc=f"niva synth -> {out}",
+                       disable=not progress)
     if workers <= 1:
         for j in todo:
             _, _, n = run_shard(j)
@@ -228,4 +229,4 @@ def _merge_latents(out: Path, jobs: list[ShardJob]) -> None:
         if not parts:
             continue
         df = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
-        atomic_write_with(out / "latents" / f"{split}.parquet", lambda tmp: df.to_parquet(tmp, index=False))
+        atomic_write_with(out / "latents" / f"{split}.parquet", lambda tmp, df=df: df.to_parquet(tmp, index=False))

@@ -1,7 +1,7 @@
 """The fast WOSAC metric engine: the official ``metric_features`` + ``metrics`` re-implemented in PyTorch.
 
 Batched over scenarios (padding), CPU or CUDA, no TensorFlow. Held to the official numbers by
-``tests/test_fast_*.py`` and ``bench/bench_metrics.py``; the official engine stays the reference for anything
+``tests/wosac/test_fast_*.py`` and ``bench/bench_metrics.py``; the official engine stays the reference for anything
 submitted or published. Entry points: ``score_scenarios`` (protos in, official per-scenario dicts out) and
 ``parity.compare`` (largest per-field differences between two engines' rows).
 """

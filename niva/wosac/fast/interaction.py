@@ -144,7 +144,8 @@ def time_to_collision(x, y, length, width, heading, valid, n_eval: int, speed: t
         long_d = rel_x - el / 2.0 - long_off
         lat_overlap = torch.abs(rel_y) - ew / 2.0 - lat_off
         following = (long_d > 0.0) & (yaw_diff <= MAX_HEADING_DIFF) & (lat_overlap < 0.0)
-        following = following & ((lat_overlap < -SMALL_OVERLAP_THRESHOLD) | (yaw_diff <= MAX_HEADING_DIFF_FOR_SMALL_OVERLAP))
+        following = following & ((lat_overlap < -SMALL_OVERLAP_THRESHOLD)
+                                 | (yaw_diff <= MAX_HEADING_DIFF_FOR_SMALL_OVERLAP))
         ok = valid[sl, None] & following
         masked = long_d + (1.0 - ok.to(x.dtype)) * EXTREMELY_LARGE_DISTANCE
         idx = torch.argmin(masked, dim=2, keepdim=True)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-# Tolerances the fast engine is held to (tests/test_fast_parity.py): meta-metric, likelihoods, minADE.
+# Tolerances the fast engine is held to (tests/wosac/test_fast_parity.py): meta-metric, likelihoods, minADE.
 TOLERANCES: dict[str, float] = {"metametric": 1e-3, "min_average_displacement_error": 1e-4}
 LIKELIHOOD_TOLERANCE = 2e-3
 DEFAULT_TOLERANCE = 1e-3

@@ -14,11 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from niva.data.scenario import CURRENT_TIME_INDEX
 from niva.errors import NivaError
 
 N_STEPS = 91
-CURRENT = 10
-N_FUTURE = N_STEPS - CURRENT - 1
+N_FUTURE = N_STEPS - CURRENT_TIME_INDEX - 1
 _CYCLIC_TOLERANCE_M2 = 1.0
 _STOP_STATES = (1, 4)  # LANE_STATE_ARROW_STOP, LANE_STATE_STOP
 _SURFACE_STREET = 2  # map_pb2.LaneCenter.TYPE_SURFACE_STREET
@@ -281,7 +282,7 @@ def prepare(scenario, scenario_rollouts) -> PreparedScenario:
     ids, types, vals, valid = _track_arrays(scenario)
     if vals.shape[1] != N_STEPS:
         raise FastInputError(f"scenario {sid}: {vals.shape[1]} steps, expected {N_STEPS} (train/validation only)")
-    sim_rows = np.nonzero(valid[:, CURRENT])[0]
+    sim_rows = np.nonzero(valid[:, CURRENT_TIME_INDEX])[0]
     eval_ids = sorted(
         {scenario.tracks[scenario.sdc_track_index].id}
         | {scenario.tracks[r.track_index].id for r in scenario.tracks_to_predict}
@@ -299,12 +300,12 @@ def prepare(scenario, scenario_rollouts) -> PreparedScenario:
     n_roll = sim.shape[0]
     xyzh = np.empty((n_roll + 1, len(rows), N_STEPS, 4), np.float32)
     xyzh[:] = log[None, :, :, :4]
-    xyzh[1:, :, CURRENT + 1 :] = sim
+    xyzh[1:, :, CURRENT_TIME_INDEX + 1 :] = sim
     lwh = log[:, :, 4:7].copy()
-    lwh[:, CURRENT + 1 :] = lwh[:, CURRENT : CURRENT + 1]
+    lwh[:, CURRENT_TIME_INDEX + 1 :] = lwh[:, CURRENT_TIME_INDEX : CURRENT_TIME_INDEX + 1]
     v = np.empty((n_roll + 1, len(rows), N_STEPS), bool)
     v[:] = valid[rows][None]
-    v[1:, :, CURRENT + 1 :] = True
+    v[1:, :, CURRENT_TIME_INDEX + 1 :] = True
 
     edges, lane_polys, lane_ids = [], [], []
     for f in scenario.map_features:

@@ -12,16 +12,22 @@ from typing import Callable
 import numpy as np
 import torch
 
+from niva.data.scenario import CURRENT_TIME_INDEX
+from niva.devices import resolve_device
 from niva.grouping import group_by_budget
 from niva.wosac.aggregate import METRIC_FIELDS
 from niva.wosac.fast import estimators as est
 from niva.wosac.fast.batch import Batch, collate
 from niva.wosac.fast.interaction import distance_to_nearest_object, time_to_collision
 from niva.wosac.fast.kinematics import (
-    DT, central_diff, displacement_error, kinematic_features, kinematic_validity,
+    DT,
+    central_diff,
+    displacement_error,
+    kinematic_features,
+    kinematic_validity,
 )
 from niva.wosac.fast.map_features import distance_to_road_edge, red_light_violation
-from niva.wosac.fast.prepare import CURRENT, FastInputError, PreparedScenario, prepare
+from niva.wosac.fast.prepare import FastInputError, PreparedScenario, prepare
 
 LIKELIHOOD_FIELDS = (
     "linear_speed", "linear_acceleration", "angular_speed", "angular_acceleration",
@@ -30,7 +36,7 @@ LIKELIHOOD_FIELDS = (
 )
 assert tuple(f + "_likelihood" for f in LIKELIHOOD_FIELDS) == METRIC_FIELDS[3:13], "SimAgentMetrics changed"
 TYPE_VEHICLE = 1
-F = CURRENT + 1  # first future step
+F = CURRENT_TIME_INDEX + 1  # first future step
 
 
 @dataclass
@@ -73,7 +79,7 @@ def compute_features(batch: Batch) -> Features:
         road = distance_to_road_edge(batch, batch.xyzh[:, :, :e, F:], batch.lwh[:, :e, F:], scored)
     else:
         road = torch.full_like(fut_valid, float("nan"), dtype=x.dtype)
-    red = red_light_violation(batch, torch.stack([x, y], dim=-1)[:, :, :e, CURRENT:], scored)
+    red = red_light_violation(batch, torch.stack([x, y], dim=-1)[:, :, :e, CURRENT_TIME_INDEX:], scored)
 
     log_valid = valid[:, 0, :e]  # [S, E, 91]
     err = displacement_error(batch.xyzh[:, :, :e, :, :3], batch.xyzh[:, :1, :e, :, :3])
@@ -194,15 +200,11 @@ def _batches(items: list[PreparedScenario], pair_budget: int) -> list[list[int]]
     return out
 
 
-def default_device() -> torch.device:
-    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
-
-
 def score_prepared(items: list[PreparedScenario], config, device=None, pair_budget: int = 6_000_000,
                    threads: int | None = 1) -> list[dict]:
     """Score already prepared scenarios (see ``score_scenarios``); raises ``FastInputError`` for unscorable ones."""
     config = _resolve_config(config)
-    device = torch.device(device) if device is not None else default_device()
+    device = resolve_device(device)
     for it in items:
         check_scorable(it)
     rows: list[dict | None] = [None] * len(items)

@@ -1,0 +1,452 @@
+"""The model options beyond the paper: the kinematic action space and the conditional intention prior, each
+honoured, exact where it must be, and the paper's way unchanged when they are off."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+from sampler_fixtures import batch_for, one_thread, scenarios, tiny_model  # noqa: F401 (autouse fixture)
+
+from niva.model.actions import (
+    MAX_REVERSE_STEP,
+    STANDSTILL_DH,
+    actions_to_world,
+    is_kinematic,
+    kinematic_action,
+    kinematic_observation,
+    max_curvature,
+    world_to_actions,
+)
+from niva.model.config import NivaConfig
+from niva.sim.sampler import ClosedLoopSampler, SamplerOptions, draw_factors
+
+
+def _arc(steps: int = 30, speed: float = 8.0, yaw_rate: float = 0.15, dt: float = 0.1) -> torch.Tensor:
+    """Poses [1, 1, T, 4] of a no-slip drive: accelerating along an arc."""
+    pose = torch.zeros(4)
+    out = [pose]
+    for k in range(steps - 1):
+        v = speed + 0.2 * k
+        dh = yaw_rate * dt
+        ds = v * dt
+        pose = actions_to_world(pose, torch.tensor([ds, ds * math.tan(dh / 2), 0.01, dh]))
+        out.append(pose)
+    return torch.stack(out)[None, None]
+
+
+def test_kinematic_observation_inverts_a_no_slip_log_exactly():
+    poses = _arc()
+    actions, valid = world_to_actions(poses)
+    kin = torch.ones(1, 1, dtype=torch.bool)
+    obs, obs_valid = kinematic_observation(actions, valid, kin)
+    assert not bool(obs_valid[0, 0, 1]) and bool(obs_valid[0, 0, 2:].all())  # dv needs two steps
+    torch.testing.assert_close(obs[0, 0, 2:, 0], actions[0, 0, 2:, 0] - actions[0, 0, 1:-1, 0])
+    # integrating the observations back with the motion model reproduces the logged poses
+    curvature = max_curvature(torch.ones(1, dtype=torch.long))
+    prev_dx, pose, rebuilt = actions[0, 0, 1, 0], poses[0, 0, 1], []
+    for t in range(2, poses.shape[2]):
+        a = kinematic_action(obs[0, 0, t], prev_dx, kin[0, 0], curvature[0])
+        pose = actions_to_world(pose, a)
+        prev_dx = a[0]
+        rebuilt.append(pose)
+    torch.testing.assert_close(torch.stack(rebuilt), poses[0, 0, 2:], atol=1e-4, rtol=0)
+
+
+def test_kinematic_action_is_physically_possible():
+    kin = torch.ones(5, dtype=torch.bool)
+    curvature = max_curvature(torch.tensor([1, 1, 1, 3, 3]))
+    obs = torch.tensor([[-0.5, 0.3, 0.0, 0.4],    # brake past standstill, slide sideways, spin
+                        [0.0, 0.2, 0.0, 0.3],     # standing still, spin
+                        [0.1, -0.2, 0.0, 0.5],    # slow, sharp turn
+                        [0.0, 0.0, 0.0, -0.2],
+                        [0.05, 0.0, 0.0, 0.02]])
+    prev_dx = torch.tensor([0.2, 0.0, 0.3, 0.0, 0.5])
+    a = kinematic_action(obs, prev_dx, kin, curvature)
+    assert bool((a[:, 0] >= -MAX_REVERSE_STEP - 1e-7).all())  # never backwards beyond jitter
+    assert float(a[0, 0]) == pytest.approx(-MAX_REVERSE_STEP)
+    assert bool((a[:, 3].abs() <= curvature * a[:, 0].abs() + STANDSTILL_DH + 1e-7).all())  # bounded curvature
+    torch.testing.assert_close(a[:, 1], a[:, 0] * torch.tan(a[:, 3] / 2))  # no slip
+    assert float(a[1, 3].abs()) <= STANDSTILL_DH + 1e-7  # a standing car does not turn on the spot
+    # other agent types take the observation as it is (pedestrians keep displacements)
+    ped = kinematic_action(obs, prev_dx, torch.zeros(5, dtype=torch.bool), curvature)
+    assert torch.equal(ped, obs)
+
+
+def test_config_rejects_unknown_options():
+    with pytest.raises(ValueError, match="action_space"):
+        NivaConfig(action_space="bicycle")
+    with pytest.raises(ValueError, match="intention_prior"):
+        NivaConfig(intention_prior="learned")
+    assert NivaConfig().action_space == "displacement" and NivaConfig().intention_prior == "global"  # the paper
+
+
+def test_kinematic_targets_are_used_for_vehicles_only():
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(1))
+    actions, valid = world_to_actions(batch.pose, batch.valid)
+    obs, obs_valid = model.observations(actions, valid, batch.agent_type)
+    paper = tiny_model()
+    plain, plain_valid = paper.observations(actions, valid, batch.agent_type)
+    kin = model.kinematic_mask(batch.agent_type)
+    assert bool(kin.any())
+    # the non-kinematic agents (and every component but the first) are the paper's normalised actions
+    torch.testing.assert_close(obs[~kin], plain[~kin])
+    torch.testing.assert_close(obs[kin][..., 1:], plain[kin][..., 1:] * obs_valid[kin][..., None])
+    expect = (actions[..., 0] - torch.nn.functional.pad(actions[..., :-1, 0], (1, 0))) / model.cfg.kinematic_dv_scale
+    torch.testing.assert_close(obs[kin][..., 0], (expect * obs_valid)[kin])
+
+
+@pytest.mark.parametrize("noise", ["fixed", "fresh"])
+def test_kinematic_sampler_cached_equals_reencoding_and_obeys_the_motion_model(noise):
+    model = tiny_model(action_space="kinematic", intention_prior="conditional")
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=3, num_steps=12, noise=noise)
+    cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    reenc = ClosedLoopSampler(model, dataclasses.replace(opts, cached=False)).sample(batch, [1, 2])
+    torch.testing.assert_close(cached.pose, reenc.pose, atol=1e-4, rtol=0)
+    # every simulated vehicle moves along its heading (no slip, no reversing beyond jitter)
+    B, R, N, T, _ = cached.pose.shape
+    start = batch.pose[:, None, :, 10].expand(B, R, N, 4)
+    seq = torch.cat([start[:, :, :, None], cached.pose], dim=3)
+    acts, _ = world_to_actions(seq)
+    kin = (model.kinematic_mask(batch.agent_type) & cached.simulated)[:, None].expand(B, R, N)
+    a = acts[..., 1:, :][kin]  # [agents, T, 4]
+    assert a.numel() > 0
+    assert bool((a[..., 0] >= -MAX_REVERSE_STEP - 1e-5).all())
+    torch.testing.assert_close(a[..., 1], a[..., 0] * torch.tan(a[..., 3] / 2), atol=1e-4, rtol=0)
+
+
+def test_conditional_prior_is_per_agent_and_trained():
+    model = tiny_model(intention_prior="conditional")
+    batch = batch_for(model, scenarios(2))
+    with torch.no_grad():
+        model.intention_cond.mlp.fc2.weight.normal_(0.0, 1.0)  # break the uniform start
+    log_p = model.intention_log_prior(batch)
+    B, N = batch.agent_mask.shape
+    assert log_p.shape == (B, N, model.cfg.num_intentions)
+    torch.testing.assert_close(log_p.exp().sum(-1), torch.ones(B, N))
+    assert not torch.allclose(log_p[0, 0], log_p[0, 1])  # it depends on the agent
+    # an agent seen by "now" gets a prior of its history only: scrambling the future changes nothing for it (an
+    # agent that enters later is read at its first step, its own "now"; padding rows are meaningless)
+    poisoned = dataclasses.replace(batch, pose=batch.pose.clone())
+    poisoned.pose[:, :, 11:] += 50.0
+    seen = batch.valid[:, :, :11].any(-1)
+    seen &= batch.agent_mask
+    torch.testing.assert_close(model.intention_log_prior(poisoned)[seen], log_p[seen])
+    # the loss trains it (KL(q(z) || p(z | ...)) has a gradient into the prior's parameters)
+    model.train()
+    loss, _ = model.loss(batch)
+    loss.backward()
+    assert model.intention_cond.mlp.fc2.weight.grad.abs().sum() > 0
+    assert model.intention_logits.grad is None or float(model.intention_logits.grad.abs().sum()) == 0.0
+
+
+def test_sampler_draws_intentions_from_the_conditional_prior():
+    model = tiny_model(intention_prior="conditional")
+    batch = batch_for(model, scenarios(2))
+    with torch.no_grad():  # a prior certain of intention 2 for every agent
+        model.intention_cond.mlp.fc2.bias.copy_(torch.tensor([-30.0, -30.0, 30.0]))
+    res = ClosedLoopSampler(model, SamplerOptions(num_rollouts=4, num_steps=2)).sample(batch, [1, 2])
+    assert bool((res.intention[batch.agent_mask[:, None].expand_as(res.intention)] == 2).all())
+    # the global prior keeps the paper's draws exactly
+    paper = tiny_model()
+    counts = [int(c) for c in batch.agent_mask.sum(1)]
+    opts = SamplerOptions(num_rollouts=4, num_steps=2)
+    a = draw_factors(paper, counts, batch.agent_mask.shape[1], [1, 2], opts)
+    b = ClosedLoopSampler(paper, opts).draw(batch, [1, 2])
+    assert torch.equal(a.intention, b.intention) and torch.equal(a.noise, b.noise)
+
+
+def _vehicle_steps(model, batch, res):
+    B, R, N, T, _ = res.pose.shape
+    start = batch.pose[:, None, :, 10].expand(B, R, N, 4)
+    acts, _ = world_to_actions(torch.cat([start[:, :, :, None], res.pose], dim=3))
+    kin = (is_kinematic(batch.agent_type) & res.simulated)[:, None].expand(B, R, N)
+    return acts[..., 1:, :][kin]
+
+
+def test_constraints_option_projects_displacement_steps():
+    model = tiny_model()
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=3, num_steps=10, noise="fresh")
+    free = _vehicle_steps(model, batch, ClosedLoopSampler(model, opts).sample(batch, [1, 2]))
+    held = _vehicle_steps(model, batch, ClosedLoopSampler(model, dataclasses.replace(opts, constraints=True))
+                          .sample(batch, [1, 2]))
+    slip = lambda a: (a[..., 1] - a[..., 0] * torch.tan(a[..., 3] / 2)).abs().max()  # noqa: E731
+    assert float(slip(free)) > 1e-3  # the paper's space slides sideways under noise ...
+    assert float(slip(held)) < 1e-4  # ... the projected one does not
+    assert bool((held[..., 0] >= -MAX_REVERSE_STEP - 1e-5).all())
+
+
+def test_recovery_actions_of_the_log_itself_are_its_actions():
+    from niva.model.actions import recovery_actions
+
+    poses = _arc()
+    valid = torch.ones(poses.shape[:-1], dtype=torch.bool)
+    a, av = world_to_actions(poses, valid)
+    r, rv = recovery_actions(poses, valid, poses, valid)
+    torch.testing.assert_close(r, a)
+    assert torch.equal(rv, av)
+    # from an offset state the recovery step points back at the logged pose
+    off = poses.clone()
+    off[..., 5, 1] += 0.5
+    r, _ = recovery_actions(off, valid, poses, valid)
+    torch.testing.assert_close(actions_to_world(off[0, 0, 5], r[0, 0, 6]), poses[0, 0, 6], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("space,target", [("kinematic", "best"), ("displacement", "recovery")])
+def test_guided_rollout_keeps_the_history_stays_nearer_the_log_and_trains(space, target):
+    from niva.model.finetune import finetune_loss, guided_rollout
+
+    model = tiny_model(action_space=space)
+    batch = batch_for(model, scenarios(2))
+    g = torch.Generator().manual_seed(0)
+    pose1, valid1 = guided_rollout(model, batch, candidates=1, generator=g)  # K = 1: the mean rollout
+    pose8, valid8 = guided_rollout(model, batch, candidates=16, generator=g)
+    assert torch.equal(pose8[:, :, :11], batch.pose[:, :, :11]) and torch.equal(valid8, valid1)
+    sim = batch.agent_mask & batch.valid[:, :, 10]
+    ok = batch.valid[:, :, 11:] & sim[..., None]
+    err = lambda p: (p[:, :, 11:, :2] - batch.pose[:, :, 11:, :2]).norm(dim=-1)[ok].mean()  # noqa: E731
+    assert float(err(pose8)) < float(err(pose1))  # choosing the closest candidate keeps the rollout near the log
+    model.train()
+    loss, logs = finetune_loss(model, batch, candidates=4, generator=g, target=target)
+    assert torch.isfinite(loss) and float(logs["steps"]) > 0
+    loss.backward()
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in model.blocks.parameters())
+
+
+def test_leader_features_see_the_car_ahead_and_the_red_light():
+    from niva.data.features import context_features
+
+    # agent 0 at x = 0 heading +x at 10 m/s; agent 1 20 m ahead at 6 m/s; agent 2 beside agent 0 (another lane)
+    T = 3
+    pose = torch.zeros(1, 3, T, 4)
+    for t in range(T):
+        pose[0, 0, t, 0] = 1.0 * t
+        pose[0, 1, t, 0] = 20.0 + 0.6 * t
+        pose[0, 2, t, :2] = torch.tensor([5.0 + t, 3.7])
+    valid = torch.ones(1, 3, T, dtype=torch.bool)
+    size = torch.tensor([[[4.5, 2.0, 1.5]] * 3])
+    sig_pose = torch.tensor([[[40.0, 0.0, 0.0], [40.0, 3.7, math.pi]]])  # a stop line ahead; one facing the other way
+    sig_state = torch.full((1, T, 2), 4)  # STOP
+    f = context_features(pose, valid, size, sig_pose, sig_state)
+    assert f.shape == (1, 3, T, 5)
+    has, gap, rel, red, red_d = f[0, 0, -1]
+    assert float(has) == 1.0
+    assert float(gap) * 20 == pytest.approx(20.0 + 1.2 - 2.0 - 4.5, abs=1e-4)  # bumper to bumper
+    assert float(rel) * 10 == pytest.approx(6.0 - 10.0, abs=1e-3)
+    assert float(red) == 1.0 and float(red_d) * 20 == pytest.approx(38.0, abs=1e-4)
+    assert float(f[0, 1, -1, 0]) == 0.0 and float(f[0, 1, -1, 1]) == 3.0  # nobody ahead of the leader
+    assert float(f[0, 2, -1, 3]) == 0.0  # the other lane's agent does not see a stop line facing it the other way
+    green = context_features(pose, valid, size, sig_pose, torch.full((1, T, 2), 6))
+    assert float(green[0, 0, -1, 3]) == 0.0
+
+
+def test_lane_features_offset_heading_error_and_the_turn_ahead():
+    from niva.data.features import lane_features
+
+    # a lane along +x (tokens every 7 m) that curves left after x = 21; the agent 0.6 m left of it, yawed 0.1 rad
+    cents = [(7.0 * k, 0.0, 0.0) for k in range(4)] + [(29.0, 2.0, 0.8)]
+    map_pose = torch.tensor([cents])
+    lanes = torch.ones(1, len(cents), dtype=torch.bool)
+    pose = torch.tensor([[[[14.0, 0.6, 0.0, 0.1]], [[20.0, 0.0, 0.0, 0.0]]]])  # [B=1, N=2, T=1, 4]
+    f = lane_features(pose, torch.ones(1, 2, 1, dtype=torch.bool), map_pose, lanes)
+    found, off, err, ahead = f[0, 0, 0]
+    assert float(found) == 1.0
+    assert float(off) * 2 == pytest.approx(0.6, abs=1e-5)  # left of the lane: positive
+    assert float(err) * 0.5 == pytest.approx(-0.1, abs=1e-5)  # the lane points 0.1 rad right of the heading
+    assert float(f[0, 1, 0, 3]) * 0.5 == pytest.approx(0.8, abs=1e-4)  # 9 m ahead the lane curves left
+    other_way = lane_features(pose.clone().index_fill_(-1, torch.tensor([3]), math.pi),
+                              torch.ones(1, 2, 1, dtype=torch.bool), map_pose, lanes)
+    assert float(other_way[0, 0, 0, 0]) == 0.0  # a lane running the other way is not the agent's
+
+
+@pytest.mark.parametrize("changes", [dict(leader_features=True),
+                                     dict(leader_features=True, lane_features=True, action_space="kinematic")])
+def test_context_features_cached_equals_reencoding(changes):
+    model = tiny_model(**changes)
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=2, num_steps=8, noise="fresh")
+    cached = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    reenc = ClosedLoopSampler(model, dataclasses.replace(opts, cached=False)).sample(batch, [1, 2])
+    torch.testing.assert_close(cached.pose, reenc.pose, atol=1e-4, rtol=0)
+
+
+def test_cpu_profile_yaml_is_the_python_profile():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    assert NivaConfig.profile("cpu") == NivaConfig.from_overrides("paper", config_file=root / "configs/train_cpu.yaml")
+
+
+def test_cap_to_gap_stops_a_follower_short_of_its_leader():
+    from niva.model.actions import cap_to_gap
+
+    action = torch.tensor([[1.5, 0.0, 0.0, 0.02], [1.5, 0.0, 0.0, 0.0], [0.2, 0.0, 0.0, 0.0], [1.5, 0.0, 0.0, 0.0]])
+    gap = torch.tensor([2.0, 0.5, 2.0, 0.5])
+    lead_dx = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    apply = torch.tensor([True, True, True, False])
+    out = cap_to_gap(action, gap, lead_dx, apply, min_gap=1.0)
+    assert out[0, 0] == pytest.approx(1.0) and out[0, 1] == pytest.approx(torch.tan(torch.tensor(0.01)) * 1.0)
+    assert float(out[1, 0]) == 0.0  # already inside the gap: it stops (never backs into the follower behind)
+    assert torch.equal(out[2], action[2]) and torch.equal(out[3], action[3])  # far enough / not applied
+
+
+def test_safety_gap_option_never_closes_a_gap_below_the_minimum_more_than_the_free_model():
+    from niva.data.features import nearest_leader
+
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=3, num_steps=12, noise="fresh")
+    free = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    held = ClosedLoopSampler(model, dataclasses.replace(opts, safety_gap=1.0)).sample(batch, [1, 2])
+    B, R, N, T, _ = held.pose.shape
+    size = batch.size[:, None].expand(B, R, N, 3).reshape(B * R, N, 3)
+    sim = held.simulated[:, None].expand(B, R, N).reshape(B * R, N)
+    kin = model.kinematic_mask(batch.agent_type)[:, None].expand(B, R, N).reshape(B * R, N)
+
+    def worst_gap(res):
+        has, gap, _ = nearest_leader(res.pose.reshape(B * R, N, T, 4), sim[..., None].expand(-1, -1, T), size)
+        keep = has & (kin & sim)[:, None]
+        return float(gap[keep].min()) if bool(keep.any()) else float("inf")
+
+    assert worst_gap(held) >= min(worst_gap(free), 1.0) - 0.05
+
+
+def test_policy_takes_the_checkpoints_sampling_defaults_unless_overridden():
+    from niva.sim.niva_policy import NivaPolicy
+
+    model = tiny_model(action_space="kinematic")
+    model.cfg = model.cfg.replace(sample_noise="fresh", sample_temperature=0.5, sample_safety_gap=1.5,
+                                  sample_rest_speed=0.3)
+    p = NivaPolicy(model=model)
+    assert (p.options.noise, p.options.noise_scale, p.options.safety_gap) == ("fresh", 0.5, 1.5)
+    assert p.options.rest_speed == 0.3 and NivaPolicy(model=model, rest_speed=0.0).options.rest_speed == 0.0
+    q = NivaPolicy(model=model, noise="fixed", noise_scale=1.0, safety_gap=0.0, constraints="true")
+    got = (q.options.noise, q.options.noise_scale, q.options.safety_gap, q.options.constraints)
+    assert got == ("fixed", 1.0, 0.0, True)
+    with pytest.raises(ValueError, match="true or false"):
+        NivaPolicy(model=model, constraints="maybe")
+
+
+def test_finetune_steps_run_after_the_schedule(tmp_path):
+    from model_fixtures import scenes, tiny_config
+
+    from niva.model.train import lr_factor, train
+
+    cfg = tiny_config(max_steps=3, finetune_steps=2, finetune_candidates=2, finetune_lr=1e-4, eval_every=1000,
+                      checkpoint_every=1000, action_space="kinematic")
+    res = train(cfg, train_cache=scenes(), out_dir=tmp_path, progress=False, tensorboard=False)
+    assert res.steps == 5
+    assert lr_factor(3, cfg, 3) == pytest.approx(1e-4 / cfg.lr) and lr_factor(2, cfg, 3) != lr_factor(3, cfg, 3)
+
+
+def test_every_lever_study_config_is_a_valid_override_of_the_cpu_profile():
+    from pathlib import Path
+
+    files = sorted((Path(__file__).resolve().parents[2] / "configs" / "levers").glob("*.yaml"))
+    assert len(files) >= 6
+    for f in files:
+        cfg = NivaConfig.from_overrides("cpu", config_file=f)  # unknown fields and bad values fail here
+        assert cfg.max_steps > 0, f
+
+
+def test_config_overrides_apply_in_order_profile_file_flags(tmp_path):
+    from niva.model.config import ConfigError
+
+    f = tmp_path / "c.yaml"
+    f.write_text("model: {n_map: 128, d_model: 48}\ntrain: {lr: 0.001}\n")  # n_map 128 is the paper default
+    cfg = NivaConfig.from_overrides("cpu", config_file=f, overrides={"lr": 0.005, "action_scale": [1, 2, 3, 4]})
+    cpu = NivaConfig.profile("cpu")
+    assert (cfg.n_map, cfg.d_model, cfg.lr, cfg.action_scale) == (128, 48, 0.005, (1, 2, 3, 4))
+    assert cfg.replace(n_map=cpu.n_map, d_model=cpu.d_model, lr=cpu.lr, action_scale=cpu.action_scale) == cpu
+    with pytest.raises(ConfigError, match="unknown NivaConfig field"):
+        NivaConfig.from_overrides("cpu", overrides={"n_maps": 3})
+    f.write_text("n_maps: 3\n")
+    with pytest.raises(ConfigError, match=f"{f}: unknown NivaConfig field"):
+        NivaConfig.from_overrides("cpu", config_file=f)
+
+
+def test_style_free_bits_only_change_the_style_kl_term():
+    from model_fixtures import batch_of, scenes, tiny_config
+
+    from niva.model.emission import kl_diag_gaussian_std_normal
+    from niva.model.niva import Niva
+
+    torch.manual_seed(0)
+    plain = Niva(tiny_config()).eval()
+    free = Niva(tiny_config(style_free_bits=5.0)).eval()
+    free.load_state_dict(plain.state_dict())
+    batch = batch_of(scenes(), plain.cfg)
+    loss0, logs0 = plain.loss(batch, sample_style=False)
+    loss1, logs1 = free.loss(batch, sample_style=False)
+    m, lv = plain.infer_style(batch)
+    kl = kl_diag_gaussian_std_normal(m.float(), lv.float())
+    agents = (logs0["agents"] > 0)
+    assert agents and float(kl.detach().max()) < 5.0  # below the free nats everywhere: the style KL costs nothing
+    assert torch.isclose(loss1 - loss0, (5.0 * logs0["agents"] - logs0["kl_b"] * logs0["agents"]) / logs0["steps"],
+                         rtol=1e-4, atol=1e-6)
+    assert torch.equal(logs0["kl_b"], logs1["kl_b"])  # the logged KL is the true one
+
+
+def test_dead_intentions_restart_as_copies_of_the_busiest_one():
+    from model_fixtures import batch_of, scenes, tiny_config
+
+    from niva.model.niva import Niva
+
+    torch.manual_seed(0)
+    model = Niva(tiny_config(intention_prior="conditional", intention_reset_every=10, num_intentions=6))
+    model.train()
+    model.loss(batch_of(scenes(), model.cfg))  # the E-step counts its assignments in training
+    assert float(model.intention_usage.sum()) > 0
+    model.intention_usage.copy_(torch.tensor([0.0, 1.0, 90.0, 0.0, 0.0, 9.0]))
+    before = model.intention.weight.detach().clone()
+    dead = model.reset_dead_intentions(torch.Generator().manual_seed(0))
+    assert dead == [0, 1, 3, 4]
+    w = model.intention.weight.detach()
+    assert torch.equal(w[[2, 5]], before[[2, 5]])  # the used codes are kept
+    for k in dead:
+        assert not torch.equal(w[k], w[2])
+        assert (w[k] - w[2]).norm() < 0.5 * (before[k] - before[2]).norm()  # near the busiest code now
+        assert torch.equal(model.intention_cond.mlp.fc2.weight[k], model.intention_cond.mlp.fc2.weight[2])
+    assert float(model.intention_usage.sum()) == 0
+    assert model.reset_dead_intentions() == []  # nothing counted since: nothing to restart
+
+
+def test_dead_intention_restarts_run_inside_training(tmp_path):
+    from model_fixtures import scenes, tiny_config
+
+    from niva.model.train import train
+
+    cfg = tiny_config(max_steps=4, intention_reset_every=2, style_free_bits=1.0, eval_every=1000,
+                      checkpoint_every=1000)
+    res = train(cfg, train_cache=scenes(), out_dir=tmp_path, progress=False, tensorboard=False)
+    assert res.steps == 4
+
+
+def test_rest_rule_holds_standing_pedestrians_and_nothing_else():
+    from niva.data.scenario import AgentType
+
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(2))
+    types = batch.agent_type.clone()
+    types[:, 0] = AgentType.PEDESTRIAN  # one pedestrian per scene, the rest as generated
+    batch = dataclasses.replace(batch, agent_type=types)
+    opts = SamplerOptions(num_rollouts=2, num_steps=6, noise="fresh")
+    free = ClosedLoopSampler(model, opts).sample(batch, [0, 1])
+    # a threshold no expected step reaches: every simulated pedestrian stands where it stood at "now"
+    held = ClosedLoopSampler(model, dataclasses.replace(opts, rest_speed=1e3)).sample(batch, [0, 1])
+    B, R, N, T, _ = held.pose.shape
+    now = batch.pose[:, None, :, batch.current_index[0]].expand(B, R, N, 4)
+    moved = (held.pose - now[:, :, :, None]).abs().amax(dim=(-1, -2))  # [B, R, N]
+    free_moved = (free.pose - now[:, :, :, None]).abs().amax(dim=(-1, -2))
+    ped = ((types == AgentType.PEDESTRIAN) & held.simulated)[:, None].expand(B, R, N)
+    others = ((types != AgentType.PEDESTRIAN) & held.simulated)[:, None].expand(B, R, N)
+    assert bool(ped.any()) and bool(others.any())
+    assert float(moved[ped].max()) == 0.0 and float(free_moved[ped].max()) > 0.0
+    assert bool((moved[others] > 0).all())  # vehicles and cyclists are never held
+    # off (the default): the sampler is the model alone
+    assert SamplerOptions().rest_speed == 0.0

@@ -1,0 +1,71 @@
+"""Checkpoint provenance: recorded by training, exported with the weights, and a checkpoint that does not fit the
+data or the code is refused with how to retrain."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from model_fixtures import scenes, tiny_config
+
+from niva.model.checkpoint import load_checkpoint
+from niva.model.provenance import (
+    SHIPPED_CHECKPOINT,
+    CheckpointMismatch,
+    check_fits,
+    data_fingerprint,
+    export,
+    provenance_path,
+)
+from niva.model.train import train
+
+
+def _synth_dir(path, version="1.3.0", seed=0):
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "manifest.json").write_text(json.dumps({"generator": "niva-synth", "generator_version": version,
+                                                     "seed": seed, "profile": "default", "counts": {"training": 4}}))
+    return path
+
+
+def test_training_records_provenance_and_export_keeps_it(tmp_path):
+    data = _synth_dir(tmp_path / "synth")
+    cfg = tiny_config(max_steps=2, eval_every=1000, checkpoint_every=1000)
+    res = train(cfg, train_cache=scenes(), val_cache=scenes(), out_dir=tmp_path / "run", progress=False,
+                tensorboard=False, provenance={"command": "niva train test", "data": data_fingerprint(data)})
+    target = export(res.checkpoint_path, tmp_path / "models" / "m.pt")
+    prov = json.loads(provenance_path(target).read_text())
+    assert prov["command"] == "niva train test" and prov["steps"] == 2 and prov["wall_s"] > 0
+    assert prov["data"]["generator_version"] == "1.3.0" and prov["config_fingerprint"]
+    assert prov["val_final"]["val_nll"] == pytest.approx(res.val_final["nll"])
+    assert "optimizer" not in torch.load(target, weights_only=False)  # weights only: small
+    model, cfg2 = load_checkpoint(target)
+    assert cfg2 == cfg.replace(seed=0)
+    assert check_fits(target, data)["steps"] == 2  # the data it was trained on: accepted
+    with pytest.raises(CheckpointMismatch, match="generator 1.4.0.*make train"):
+        check_fits(target, _synth_dir(tmp_path / "other", version="1.4.0"))
+    womd = tmp_path / "womd"
+    (womd / "training").mkdir(parents=True)
+    (womd / "training" / "training.tfrecord-00000-of-00001").write_bytes(b"x")
+    with pytest.raises(CheckpointMismatch, match="not on WOMD.*make train WOMD="):
+        check_fits(target, womd)
+    with pytest.raises(CheckpointMismatch, match="another 'cpu' config"):
+        check_fits(target, data, profile="cpu")
+
+
+@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="models/niva_cpu.pt is not in this checkout")
+def test_shipped_checkpoint_loads_and_fits_the_default_data(tmp_path):
+    model, cfg = load_checkpoint(SHIPPED_CHECKPOINT)
+    prov = json.loads(provenance_path(SHIPPED_CHECKPOINT).read_text())
+    assert prov["data"]["kind"] == "synthetic" and prov["steps"] > 0 and prov["command"].startswith("niva train")
+    assert model.num_parameters() == prov["num_parameters"]
+    manifest = prov["data"]["manifest"]
+    same = tmp_path / "same"
+    same.mkdir()
+    (same / "manifest.json").write_text(json.dumps(manifest))
+    check_fits(SHIPPED_CHECKPOINT, same, profile="cpu")  # its own data and the code's cpu profile: accepted
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "manifest.json").write_text(json.dumps({**manifest, "seed": manifest["seed"] + 7}))
+    with pytest.raises(CheckpointMismatch, match="make train"):
+        check_fits(SHIPPED_CHECKPOINT, other, profile="cpu")

@@ -1,0 +1,136 @@
+"""The sampler's road-keeping rule (``niva.sim.road_guard``): signed distances, the guard itself, and its wiring.
+
+The rule must never take a vehicle's box further off the road, leave steps that stay on the road untouched, and
+be off by default (the learned model alone).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from model_fixtures import tiny_config
+from scenario_builder import full_scenario
+
+from niva.data.features import collate, scene_features
+from niva.data.scenario import scenario_from_proto
+from niva.model.actions import actions_to_world
+from niva.model.config import NivaConfig
+from niva.sim.road_guard import (
+    _box_offroad,
+    keep_on_road,
+    road_edge_segments,
+    scene_edge_segments,
+    segments_from_polylines,
+    signed_edge_distance,
+)
+from niva.sim.sampler import SamplerOptions
+
+# one straight edge along +x at y = 0: the road is on its left (y > 0), as WOMD orients road edges
+EDGE = segments_from_polylines([torch.tensor([[-50.0, 0.0], [0.0, 0.0], [50.0, 0.0]])])
+SIZE = torch.tensor([[[4.0, 2.0, 1.5]]])
+
+
+def test_signed_distance_is_negative_on_the_road():
+    pts = torch.tensor([[[3.0, 1.0], [3.0, -2.0], [0.0, 0.5]]])
+    d = signed_edge_distance(pts, EDGE)
+    assert torch.allclose(d, torch.tensor([[-1.0, 2.0, -0.5]]))
+
+
+def test_no_segment_means_nothing_to_leave():
+    none = EDGE._replace(valid=torch.zeros_like(EDGE.valid))
+    d = signed_edge_distance(torch.zeros(1, 2, 2), none)
+    assert torch.isinf(d).all() and (d < 0).all()
+
+
+def test_the_side_at_a_corner_follows_its_convexity():
+    # a road turning left around a convex corner at (0, 0): edge (-50,0) -> (0,0) -> (0,50), road on the left
+    corner = segments_from_polylines([torch.tensor([[-50.0, 0.0], [0.0, 0.0], [0.0, 50.0]])])
+    inside, outside = torch.tensor([[[-1.0, 1.0]]]), torch.tensor([[[1.0, -1.0]]])
+    assert signed_edge_distance(inside, corner).item() < 0
+    assert signed_edge_distance(outside, corner).item() > 0
+    # beyond the vertex, where only the corner point is nearest: still decided by the corner, not one segment
+    assert signed_edge_distance(torch.tensor([[[2.0, -0.5]]]), corner).item() > 0
+
+
+def _pose(y: float, heading: float) -> torch.Tensor:
+    return torch.tensor([[[0.0, y, 0.0, heading]]])
+
+
+def test_a_step_across_the_edge_is_replaced_by_one_that_stays_on():
+    last = _pose(2.0, -0.6)  # 2 m left of the edge, heading towards it
+    action = torch.tensor([[[2.5, 0.0, 0.0, -0.05]]])
+    before = _box_offroad(actions_to_world(last, action), SIZE[..., :2], EDGE)
+    assert before.item() > 0.05  # the sampled step would put a corner off the road
+    out = keep_on_road(last, action, SIZE, torch.tensor([[True]]), EDGE)
+    after = _box_offroad(actions_to_world(last, out), SIZE[..., :2], EDGE)
+    now = _box_offroad(last, SIZE[..., :2], EDGE)
+    assert after.item() <= max(now.item(), 0.0)
+    assert not torch.equal(out, action)
+    assert math.isclose(out[0, 0, 1].item(), out[0, 0, 0].item() * math.tan(0.5 * out[0, 0, 3].item()), rel_tol=1e-5)
+
+
+def test_a_box_does_not_creep_off_the_road_step_by_step():
+    # heading slightly towards the edge, many small steps: any slack per step would ratchet the box off the road
+    pose = _pose(1.6, -0.2)
+    assert _box_offroad(pose, SIZE[..., :2], EDGE).item() < 0  # starts on the road
+    action = torch.tensor([[[1.0, 0.0, 0.0, -0.01]]])
+    worst = -math.inf
+    for _ in range(40):
+        step = keep_on_road(pose, action, SIZE, torch.tensor([[True]]), EDGE)
+        pose = actions_to_world(pose, step)
+        worst = max(worst, _box_offroad(pose, SIZE[..., :2], EDGE).item())
+    assert worst <= 0.0
+    assert pose[0, 0, 0].item() > 10.0  # it kept driving along the edge rather than stopping at once
+
+
+def test_a_box_already_off_goes_no_further_off():
+    last = _pose(0.5, -0.3)  # a corner already over the edge
+    now = _box_offroad(last, SIZE[..., :2], EDGE).item()
+    assert now > 0
+    action = torch.tensor([[[1.5, 0.0, 0.0, -0.1]]])
+    out = keep_on_road(last, action, SIZE, torch.tensor([[True]]), EDGE)
+    assert _box_offroad(actions_to_world(last, out), SIZE[..., :2], EDGE).item() <= now + 1e-6
+
+
+def test_steps_that_stay_on_the_road_and_unguarded_agents_are_untouched():
+    last = torch.cat([_pose(6.0, 0.0), _pose(2.0, -0.6)], dim=1)  # far inside; heading off but not guarded
+    action = torch.tensor([[[2.0, 0.0, 0.0, 0.01], [2.5, 0.0, 0.0, -0.05]]])
+    size = SIZE.expand(1, 2, 3)
+    out = keep_on_road(last, action, size, torch.tensor([[True, False]]), EDGE)
+    assert torch.equal(out, action)
+
+
+def test_road_edges_of_a_scene_in_the_model_frame():
+    arr = scenario_from_proto(full_scenario())
+    cfg = tiny_config()
+    batch = collate([scene_features(arr, cfg)])
+    segs = road_edge_segments(batch)
+    assert segs.valid.any()
+    length = (segs.end - segs.start).norm(dim=-1)[segs.valid].sum().item()
+    assert abs(length - 30.0) < 1.0  # the fixture's one 30 m road edge, and nothing else
+    # every logged vehicle of the fixture drives on its lanes, i.e. left of the edge
+    on = batch.valid[:, :, 10] & (batch.agent_type == 1)
+    assert int(segs.has_prev.sum()) == int(segs.valid.sum()) - 1  # one polyline: every segment but the first
+    d = _box_offroad(batch.pose[:, :, 10], batch.size[..., :2], segs)
+    assert (d[on] < 0).all()
+
+
+def test_full_map_edges_equal_the_token_edges_where_both_exist():
+    arr = scenario_from_proto(full_scenario())
+    batch = collate([scene_features(arr, tiny_config())])
+    full = scene_edge_segments([arr.map], batch.origin)
+    tokens = road_edge_segments(batch)
+    assert abs((full.end - full.start).norm(dim=-1)[full.valid].sum().item() - 30.0) < 1e-3
+    probe = batch.pose[:, :, 10, :2]  # same sides and distances from either source
+    assert torch.allclose(signed_edge_distance(probe, full), signed_edge_distance(probe, tokens), atol=1e-3)
+    two = scene_edge_segments([arr.map, arr.map], batch.origin.repeat(2, 1))
+    assert two.start.shape[0] == 2 and torch.equal(two.valid[0], two.valid[1])
+
+
+def test_off_by_default_and_a_sampling_field():
+    assert SamplerOptions().road_guard is False
+    assert NivaConfig().sample_road_guard is False
+    from niva.model.config import SAMPLING_FIELDS
+
+    assert "sample_road_guard" in SAMPLING_FIELDS  # changing it never changes the trained function's fingerprint
