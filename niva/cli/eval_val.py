@@ -36,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.cli.console import CONSOLE
     from niva.executor import ExecutorLost
     from niva.jobs.eval_val import eval_val
     from niva.wosac.scoring import ScoringInterrupted
@@ -49,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
                 rollouts=args.rollouts, max_scenarios=args.max_scenarios, out=args.out, checkpoint=args.checkpoint,
                 rollout_seed=args.rollout_seed, batch_size=args.batch_size, skip_corrupt=args.skip_corrupt,
                 config=args.config, workers=args.workers, engine=args.engine, official_sample=args.official_sample,
-                bootstrap=args.bootstrap, seed=args.seed, progress=not args.no_progress, executor=executor)
+                bootstrap=args.bootstrap, seed=args.seed, progress=not args.no_progress, executor=executor,
+                echo=CONSOLE)
     except (ScoringInterrupted, ExecutorLost) as exc:  # what finished is on disk: a rerun resumes
         print(f"niva eval-val: {exc}", file=sys.stderr)
         return 3

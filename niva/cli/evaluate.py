@@ -33,8 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.cli.console import CONSOLE
     from niva.data.tfrecord import CorruptRecordError
-    from niva.jobs.evaluate import default_out, evaluate, print_doc
+    from niva.jobs.evaluate import default_out, evaluate, report_doc
     from niva.wosac.scoring import ScoringInterrupted
 
     executor = executor_from_args(args)
@@ -55,5 +56,5 @@ def run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"niva evaluate: {exc}", file=sys.stderr)
         return 2
-    print_doc(doc, out)
+    report_doc(doc, out, CONSOLE)
     return 1 if result.errors else 0

@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from niva.cli.console import CONSOLE
     from niva.executor import ExecutorLost
     from niva.jobs.submit_test import submit_test
 
@@ -48,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
                                  engine=args.engine, score=not args.no_score, num_rollouts=args.rollouts,
                                  seed=args.seed, workers=args.workers, max_scenarios=args.max_scenarios,
                                  batch_size=args.batch_size, skip_corrupt=args.skip_corrupt,
-                                 progress=not args.quiet, executor=executor)
+                                 progress=not args.quiet, executor=executor, echo=CONSOLE)
     except ExecutorLost as exc:
         print(f"niva submit-test: {exc}", file=sys.stderr)
         return 3

@@ -15,7 +15,6 @@ resolves through ``default_engine()``), the subset grows to ``DEFAULT_MAX_SCENAR
 from __future__ import annotations
 
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from niva.errors import JobFailed
+from niva.jobs.echo import LOGGING, Echo
 from niva.jobs.prepare import DEFAULT_SYNTH_DIR
 
 if TYPE_CHECKING:
@@ -91,9 +91,9 @@ def choose_policies(policies: Sequence[str] | None, checkpoint: str | None, data
     return names, checkpoint
 
 
-def write_diagnosis(data: str, out: Path, policy: str, max_scenarios: int | None) -> dict:
+def write_diagnosis(data: str, out: Path, policy: str, max_scenarios: int | None, echo: Echo = LOGGING) -> dict:
     """``OUT/<policy>/diagnose.{json,md}``: where the rollouts differ from the log, per agent type
-    (``niva.wosac.diagnose``); the Markdown table is printed too."""
+    (``niva.wosac.diagnose``); the Markdown table goes to ``echo`` too."""
     import json
 
     from niva.atomic import atomic_write_text
@@ -105,7 +105,7 @@ def write_diagnosis(data: str, out: Path, policy: str, max_scenarios: int | None
     atomic_write_text(out / "diagnose.json", json.dumps(json_safe(doc), indent=1))
     text = diagnose_markdown(doc, f"{policy}: where the rollouts differ from the log, per agent type")
     atomic_write_text(out / "diagnose.md", text)
-    print(text)
+    echo.say(text)
     return doc
 
 
@@ -114,17 +114,17 @@ def eval_val(*, womd: Path | None = None, data_dir: Path = DEFAULT_SYNTH_DIR, po
              checkpoint: str | None = None, rollout_seed: int = 0, batch_size: int = 8, skip_corrupt: bool = False,
              config: str = "2024", workers: int = max(1, os.cpu_count() or 1), engine: str | None = None,
              official_sample: float | None = None, bootstrap: int = 1000, seed: int = 0, progress: bool = True,
-             executor: "Executor | None" = None) -> EvalValResult:
+             executor: "Executor | None" = None, echo: Echo = LOGGING) -> EvalValResult:
     """Roll out and score every policy (``policies``, default all but the diagnostics) on the validation split of
     ``womd`` (a WOMD download) or of the synthetic set in ``data_dir`` (generated if missing), then write
-    ``out/leaderboard.*``. Progress and each policy's scores are printed as the run goes.
+    ``out/leaderboard.*``. Progress and each policy's scores go to ``echo`` as the run goes (the CLI: the console).
 
     ``engine`` None: ``default_engine()`` with ``DEFAULT_OFFICIAL_SAMPLE``; ``max_scenarios`` None: sized to the
     engine (``DEFAULT_MAX_SCENARIOS``). Raises :class:`~niva.errors.JobFailed` when the data or the policies
     cannot be prepared, ``ScoringInterrupted`` / ``ExecutorLost`` when a rerun must resume."""
     from niva.data.tfrecord import CorruptRecordError
     from niva.executor import LocalExecutor
-    from niva.jobs.evaluate import evaluate, print_doc
+    from niva.jobs.evaluate import evaluate, report_doc
     from niva.jobs.rollout_writer import run_rollouts
     from niva.wosac.leaderboard import write_leaderboard
     from niva.wosac.plot import plot_dataset
@@ -149,9 +149,9 @@ def eval_val(*, womd: Path | None = None, data_dir: Path = DEFAULT_SYNTH_DIR, po
         raise JobFailed("no policy available")
     engine_label = (chosen_engine if official_sample is None
                     else f"{chosen_engine} (official on a {official_sample:g} sample)")
-    print(f"eval-val: data {data}; policies {', '.join(names)}; engine {engine_label}; config {config}; "
-          f"{'all' if max_scenarios is None else max_scenarios} scenarios per policy; out {out}; "
-          f"executor {executor.describe()}")
+    echo.say(f"eval-val: data {data}; policies {', '.join(names)}; engine {engine_label}; config {config}; "
+             f"{'all' if max_scenarios is None else max_scenarios} scenarios per policy; out {out}; "
+             f"executor {executor.describe()}")
 
     failures = 0
     for name in names:
@@ -162,11 +162,11 @@ def eval_val(*, womd: Path | None = None, data_dir: Path = DEFAULT_SYNTH_DIR, po
                                workers=max(1, workers), max_scenarios=max_scenarios, batch_size=batch_size,
                                policy_kwargs=kwargs, skip_corrupt=skip_corrupt, progress=progress,
                                executor=executor)
-        print(f"[{name}] rollouts: {summary.simulated} simulated, {summary.skipped} resumed, "
-              f"{len(summary.failed)} failed ({time.perf_counter() - t0:.0f} s)"
-              + (f"; data: {summary.corrupt.describe()}" if summary.corrupt.count else ""))
+        echo.say(f"[{name}] rollouts: {summary.simulated} simulated, {summary.skipped} resumed, "
+                 f"{len(summary.failed)} failed ({time.perf_counter() - t0:.0f} s)"
+                 + (f"; data: {summary.corrupt.describe()}" if summary.corrupt.count else ""))
         for message in summary.failed[:5]:
-            print(f"  FAILED {message}", file=sys.stderr)
+            echo.warn(f"  FAILED {message}")
         try:
             doc, result = evaluate(rollouts_dir(policy_out), data, policy_out, name, config=config,
                                    engine=chosen_engine, workers=max(1, workers), max_scenarios=max_scenarios,
@@ -175,16 +175,16 @@ def eval_val(*, womd: Path | None = None, data_dir: Path = DEFAULT_SYNTH_DIR, po
         except (ScoringInterrupted, CorruptRecordError):
             raise  # a rerun resumes / the data itself is damaged: the CLI prints it once (with the --skip-corrupt hint)
         except (FileNotFoundError, ValueError, RuntimeError) as exc:
-            print(f"niva eval-val: [{name}] {exc}", file=sys.stderr)
+            echo.warn(f"niva eval-val: [{name}] {exc}")
             failures += 1
             continue
         failures += bool(result.errors or summary.failed)
-        print_doc(doc, policy_out)
-        write_diagnosis(data, policy_out, name, max_scenarios)
+        report_doc(doc, policy_out, echo)
+        write_diagnosis(data, policy_out, name, max_scenarios, echo)
         by_id = {r["scenario_id"]: r for r in result.records}
         plots = plot_dataset(data, rollouts_dir(policy_out), policy_out / "plots", scenario_ids=list(by_id)[:N_PLOTS],
                              metrics_by_id=by_id, policy=name)
-        print(f"  plots: {', '.join(str(p) for p in plots)}")
+        echo.say(f"  plots: {', '.join(str(p) for p in plots)}")
 
     paths = write_leaderboard([out], out / "leaderboard")
     return EvalValResult(out=out, data=data, policies=names, failures=failures, leaderboard=paths)

@@ -6,10 +6,10 @@ rerunning the same call after a crash or Ctrl-C only scores what is left.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from niva.jobs.echo import LOGGING, Echo
 from niva.jobs.prepare import DEFAULT_SYNTH_DIR
 
 if TYPE_CHECKING:
@@ -70,25 +70,25 @@ def evaluate(rollouts: Path, data=None, out: Path | None = None, policy: str | N
     return doc, result
 
 
-def print_doc(doc: dict[str, Any], out: Path) -> None:
-    """The run's buckets with their CIs, the engines' parity and the failures, as every scoring job prints them."""
+def report_doc(doc: dict[str, Any], out: Path, echo: Echo = LOGGING) -> None:
+    """The run's buckets with their CIs, the engines' parity and the failures, as every scoring job reports them."""
     from niva.wosac.aggregate import BUCKET_NAMES
 
-    print(f"{doc['policy']}: {doc['n_scenarios']} scenarios, config {doc['config']}, engine {doc['engine']}")
+    echo.say(f"{doc['policy']}: {doc['n_scenarios']} scenarios, config {doc['config']}, engine {doc['engine']}")
     for name in BUCKET_NAMES:
         e = doc[name]
-        print(f"  {name:40s} {e['value']:.4f}  [{e['ci95'][0]:.4f}, {e['ci95'][1]:.4f}]")
+        echo.say(f"  {name:40s} {e['value']:.4f}  [{e['ci95'][0]:.4f}, {e['ci95'][1]:.4f}]")
     parity = doc.get("parity")
     if parity:
         meta = parity["max_abs_diff"]["metametric"]["max_abs_diff"]
         worst = max(parity["max_abs_diff"].items(), key=lambda kv: kv[1]["max_abs_diff"])
-        print(f"  parity fast vs official on {parity['n_scenarios_compared']} scenario(s): max |diff| metametric "
-              f"{meta:.2e}, largest field {worst[0]} {worst[1]['max_abs_diff']:.2e}")
+        echo.say(f"  parity fast vs official on {parity['n_scenarios_compared']} scenario(s): max |diff| metametric "
+                 f"{meta:.2e}, largest field {worst[0]} {worst[1]['max_abs_diff']:.2e}")
         if "within_tolerance" in parity:
-            print("  parity verdict: " + ("within the fast engine's tolerances" if parity["within_tolerance"] else
-                                          "OVER TOLERANCE in " + ", ".join(parity["over_tolerance"])))
+            echo.say("  parity verdict: " + ("within the fast engine's tolerances" if parity["within_tolerance"] else
+                                             "OVER TOLERANCE in " + ", ".join(parity["over_tolerance"])))
     if doc["tl_guard"]["n_scenarios"]:
-        print(f"  traffic-light guard applied to {doc['tl_guard']['n_scenarios']} scenario(s)")
+        echo.say(f"  traffic-light guard applied to {doc['tl_guard']['n_scenarios']} scenario(s)")
     for err in doc["errors"]["items"][:5]:
-        print(f"  FAILED {err['scenario_id']}: {err['error']}", file=sys.stderr)
-    print(f"  report: {out}/metrics.json, {out}/summary.md, {out}/scenario_metrics.parquet")
+        echo.warn(f"  FAILED {err['scenario_id']}: {err['error']}")
+    echo.say(f"  report: {out}/metrics.json, {out}/summary.md, {out}/scenario_metrics.parquet")

@@ -10,13 +10,13 @@ are Waymo's secret).
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from niva.errors import JobFailed
+from niva.jobs.echo import LOGGING, Echo
 from niva.jobs.prepare import DEFAULT_SYNTH_DIR
 
 if TYPE_CHECKING:
@@ -48,11 +48,12 @@ def submit_test(policy: str, *, policy_kwargs: Mapping[str, Any] | None = None, 
                 max_shard_mb: float = 512, config: str = "2024", engine: str | None = None, score: bool = True,
                 num_rollouts: int = 32, seed: int = 0, workers: int = 1, max_scenarios: int | None = None,
                 batch_size: int = 8, skip_corrupt: bool = False, progress: bool = True,
-                executor: "Executor | None" = None) -> SubmitTestResult:
+                executor: "Executor | None" = None, echo: Echo = LOGGING) -> SubmitTestResult:
     """Roll ``policy`` (built with ``policy_kwargs``; ``niva`` without a checkpoint: the default CPU one, trained
     first if missing) out on the test split into ``out/<policy>/``, package ``out/<policy>.tar.gz``, validate it
-    and, on the synthetic data unless ``score`` is False, score it against the hidden futures. Each stage prints a
-    ``[n/4]`` line as it starts. A stage that fails on its input raises :class:`~niva.errors.JobFailed` naming it."""
+    and, on the synthetic data unless ``score`` is False, score it against the hidden futures. Each stage reports a
+    ``[n/4]`` line to ``echo`` as it starts (the CLI: the console). A stage that fails on its input raises
+    :class:`~niva.errors.JobFailed` naming it."""
     from niva.data.womd import split_glob
     from niva.jobs.rollout import rollout
     from niva.jobs.rollout_writer import RunConfigMismatch
@@ -86,21 +87,21 @@ def submit_test(policy: str, *, policy_kwargs: Mapping[str, Any] | None = None, 
     out_root = Path(out)
     work = out_root / policy
     archive = out_root / f"{policy}.tar.gz"
-    print(f"[1/4] rollouts of {policy} on {test_glob} -> {work / 'rollouts'}")
+    echo.say(f"[1/4] rollouts of {policy} on {test_glob} -> {work / 'rollouts'}")
     try:
         summary = rollout(policy, test_glob, work, built=built, policy_kwargs=kwargs, num_rollouts=num_rollouts,
                           seed=seed, workers=workers, max_scenarios=max_scenarios, batch_size=batch_size,
                           skip_corrupt=skip_corrupt, progress=progress, executor=executor)
     except (RunConfigMismatch, FileNotFoundError, ValueError) as exc:  # settings, paths, data unfit for the policy
         raise JobFailed(f"error: {exc}") from exc
-    print(f"      {summary.simulated} simulated, {summary.skipped} resumed"
-          + (f", {summary.ms_per_scenario:.1f} ms/scenario" if summary.simulated else "")
-          + (f"; data: {summary.corrupt.describe()}" if summary.corrupt.count else ""))
+    echo.say(f"      {summary.simulated} simulated, {summary.skipped} resumed"
+             + (f", {summary.ms_per_scenario:.1f} ms/scenario" if summary.simulated else "")
+             + (f"; data: {summary.corrupt.describe()}" if summary.corrupt.count else ""))
     if summary.failed:
         for message in summary.failed:
-            print(f"      FAILED {message}", file=sys.stderr)
+            echo.warn(f"      FAILED {message}")
         return SubmitTestResult(archive=archive, ok=False)
-    print(f"[2/4] package -> {archive}")
+    echo.say(f"[2/4] package -> {archive}")
     try:
         meta = load_metadata(metadata_path(metadata), num_model_parameters=built.num_parameters, policy=policy,
                              allow_placeholders=synthetic)
@@ -110,31 +111,31 @@ def submit_test(policy: str, *, policy_kwargs: Mapping[str, Any] | None = None, 
                                     progress=progress)
     except (MetadataError, SubmissionError) as exc:
         raise JobFailed(f"error: {exc}") from exc
-    print(f"      {packed.num_scenarios} scenarios in {packed.num_shards} shard(s)")
-    print(f"[3/4] validate {archive} against {test_glob}" + (" (a synthetic dry run: placeholder metadata only "
-                                                              "warns)" if synthetic else ""))
+    echo.say(f"      {packed.num_scenarios} scenarios in {packed.num_shards} shard(s)")
+    echo.say(f"[3/4] validate {archive} against {test_glob}" + (" (a synthetic dry run: placeholder metadata only "
+                                                                 "warns)" if synthetic else ""))
     report = validate_archive(archive, test_glob, allow_placeholders=synthetic, max_scenarios=max_scenarios,
                               progress=progress)
-    print(report.format())
+    echo.say(report.format())
     if not report.ok:
         return SubmitTestResult(archive=archive, ok=False)
     if not synthetic:
-        print(f"[4/4] ready to upload: {archive} (no local score: the WOMD test futures are not public)")
+        echo.say(f"[4/4] ready to upload: {archive} (no local score: the WOMD test futures are not public)")
         return SubmitTestResult(archive=archive, ok=True)
     if not score:
-        print("[4/4] synthetic score skipped (--no-score)")
+        echo.say("[4/4] synthetic score skipped (--no-score)")
         return SubmitTestResult(archive=archive, ok=True)
     from niva.data.synth.writer import HIDDEN_DIR  # where `niva synth` keeps the test split's futures
-    from niva.jobs.evaluate import evaluate, print_doc
+    from niva.jobs.evaluate import evaluate, report_doc
 
     hidden = str(DEFAULT_SYNTH_DIR / HIDDEN_DIR)
-    print(f"[4/4] score against the hidden synthetic futures {hidden} (official metrics, config {config})")
+    echo.say(f"[4/4] score against the hidden synthetic futures {hidden} (official metrics, config {config})")
     try:
         doc, result = evaluate(work / "rollouts", hidden, work, policy, config=config, engine=engine,
                                workers=workers, max_scenarios=max_scenarios, num_parameters=built.num_parameters,
                                progress=progress, executor=executor)
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         raise JobFailed(f"scoring failed: {exc}") from exc
-    print_doc(doc, work)
-    print(f"archive: {archive}")
+    report_doc(doc, work, echo)
+    echo.say(f"archive: {archive}")
     return SubmitTestResult(archive=archive, ok=not result.errors, metrics=doc)

@@ -233,3 +233,17 @@ def test_niva_config_satisfies_the_feature_config_protocol():
 
     assert isinstance(NivaConfig(), FeatureConfig)
     assert isinstance(NivaConfig.profile("cpu"), FeatureConfig)
+
+
+def test_library_code_never_prints():
+    """``print`` only in the CLI package: library code logs, job functions report through their ``Echo``."""
+    root = Path(__file__).resolve().parents[2] / "niva"
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root.parent).as_posix()
+        if rel.startswith("niva/cli/"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), filename=rel)):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print":
+                found.append(f"{rel}:{node.lineno}")
+    assert not found, "print() outside niva/cli/: " + ", ".join(found)
