@@ -58,6 +58,15 @@ def agent_rows(arrays: ScenarioArrays, rollouts: Rollouts) -> list[dict[str, Any
         final_disp = np.linalg.norm(sim_xy[:, -1] - p0, axis=-1)  # [R]
         sim_speed = np.linalg.norm(np.diff(np.concatenate([np.broadcast_to(p0, (traj.shape[0], 1, 2)), sim_xy], 1),
                                            axis=1), axis=-1) / DT  # [R, 80]
+        # The rollouts' motion figures over the same agents and steps as the log's own (the log's valid steps): a
+        # policy that copies the log (log replay, as the official oracle) copies its invalid placeholder states too,
+        # and a jump to one is no motion. An agent without a logged future has none of them.
+        span = np.concatenate([[True], fv])
+        pair = span[1:] & span[:-1]  # step k reached from step k-1 (k = 0: from "now")
+        moving = bool(pair.any())
+        sim_h_all = np.concatenate([np.full((traj.shape[0], 1), tr.heading[i, now]), sim_h], 1)
+        dh = (np.diff(sim_h_all, axis=-1) + math.pi) % (2 * math.pi) - math.pi  # [R, 80]
+        turn = (dh * pair).sum(-1)
         row: dict[str, Any] = {
             "scenario_id": arrays.scenario_id,
             "object_id": int(obj),
@@ -67,11 +76,11 @@ def agent_rows(arrays: ScenarioArrays, rollouts: Rollouts) -> list[dict[str, Any
             "stationary_history": bool(np.isfinite(hist_speed) and hist_speed < STATIONARY_SPEED),
             "log_future_steps": n_f,
             "sim_final_displacement": float(final_disp.mean()),
-            "sim_mean_speed": float(sim_speed.mean()),
-            "sim_turn_abs": float(np.abs(_unwrap_turn(np.concatenate([np.full((traj.shape[0], 1), tr.heading[i, now]),
-                                                                      sim_h], 1))).mean()),
-            "sim_loop_fraction": float((np.abs(_unwrap_turn(sim_h)) > math.pi).mean()),
-            "sim_max_yaw_rate": float(np.median(np.abs(np.diff(np.unwrap(sim_h, axis=-1), axis=-1)).max(-1) / DT)),
+            "sim_mean_speed": float(sim_speed[:, pair].mean()) if moving else float("nan"),
+            "sim_turn_abs": float(np.abs(turn).mean()) if moving else float("nan"),
+            "sim_loop_fraction": (float((np.abs((dh * pair)[:, 1:].sum(-1)) > math.pi).mean()) if moving
+                                  else float("nan")),
+            "sim_max_yaw_rate": float(np.median((np.abs(dh) * pair).max(-1) / DT)) if moving else float("nan"),
         }
         if n_f:
             err = np.linalg.norm(sim_xy[:, fv] - log_xy[fv][None], axis=-1)  # [R, n_f]

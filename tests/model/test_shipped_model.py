@@ -24,7 +24,6 @@ def rows():
     policy = NivaPolicy(checkpoint=SHIPPED_CHECKPOINT)
     assert policy.options.noise == "fresh" and policy.options.safety_gap == 2.0  # the shipped sampling defaults
     assert policy.options.road_guard and policy.options.rest_speed == 0.3
-    assert policy.options.road_guard
     out = []
     for i in range(4):  # one of each road template family, seeds the benchmark does not use
         arr = scenario_from_proto(generate_scenario(1234, "validation", i)[0])
