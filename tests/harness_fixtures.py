@@ -24,6 +24,11 @@ META = SubmissionMetadata(
 )
 
 
+def rollout_bytes(out_dir: Path) -> dict[str, bytes]:
+    """``{file name: bytes}`` of a run's rollout files (``out_dir/rollouts``), to compare runs byte for byte."""
+    return {p.name: p.read_bytes() for p in list_rollout_files(out_dir / "rollouts")}
+
+
 def write_shards(root: Path, num_shards: int = 2, per_shard: int = 3, num_steps: int = 91,
                  split: str = "validation", **kwargs) -> list[Path]:
     """``root/<split>.tfrecord-0000i-of-0000n`` shards of fixture scenarios (ids ``s<shard>_<k>``)."""

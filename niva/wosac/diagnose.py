@@ -22,11 +22,14 @@ STAYS_PUT = 0.5  # m: the farthest a logged agent that "stays put" moves from it
 DT = 0.1
 
 
+def _heading_steps(heading: np.ndarray) -> np.ndarray:
+    """Signed heading change of each step along the last axis, wrapped to [-pi, pi)."""
+    return (np.diff(heading, axis=-1) + math.pi) % (2 * math.pi) - math.pi
+
+
 def _unwrap_turn(heading: np.ndarray) -> np.ndarray:
     """Total signed heading change along the last axis (unwrapped)."""
-    d = np.diff(heading, axis=-1)
-    d = (d + math.pi) % (2 * math.pi) - math.pi
-    return d.sum(-1)
+    return _heading_steps(heading).sum(-1)
 
 
 def agent_rows(arrays: ScenarioArrays, rollouts: Rollouts) -> list[dict[str, Any]]:
@@ -64,9 +67,7 @@ def agent_rows(arrays: ScenarioArrays, rollouts: Rollouts) -> list[dict[str, Any
         span = np.concatenate([[True], fv])
         pair = span[1:] & span[:-1]  # step k reached from step k-1 (k = 0: from "now")
         moving = bool(pair.any())
-        sim_h_all = np.concatenate([np.full((traj.shape[0], 1), tr.heading[i, now]), sim_h], 1)
-        dh = (np.diff(sim_h_all, axis=-1) + math.pi) % (2 * math.pi) - math.pi  # [R, 80]
-        turn = (dh * pair).sum(-1)
+        dh = _heading_steps(np.concatenate([np.full((traj.shape[0], 1), tr.heading[i, now]), sim_h], 1)) * pair
         row: dict[str, Any] = {
             "scenario_id": arrays.scenario_id,
             "object_id": int(obj),
@@ -77,10 +78,10 @@ def agent_rows(arrays: ScenarioArrays, rollouts: Rollouts) -> list[dict[str, Any
             "log_future_steps": n_f,
             "sim_final_displacement": float(final_disp.mean()),
             "sim_mean_speed": float(sim_speed[:, pair].mean()) if moving else float("nan"),
-            "sim_turn_abs": float(np.abs(turn).mean()) if moving else float("nan"),
-            "sim_loop_fraction": (float((np.abs((dh * pair)[:, 1:].sum(-1)) > math.pi).mean()) if moving
-                                  else float("nan")),
-            "sim_max_yaw_rate": float(np.median((np.abs(dh) * pair).max(-1) / DT)) if moving else float("nan"),
+            "sim_turn_abs": float(np.abs(dh.sum(-1)).mean()) if moving else float("nan"),
+            # loops and yaw rate over the simulated steps only (the step from "now" is the history's)
+            "sim_loop_fraction": float((np.abs(dh[:, 1:].sum(-1)) > math.pi).mean()) if moving else float("nan"),
+            "sim_max_yaw_rate": float(np.median(np.abs(dh[:, 1:]).max(-1) / DT)) if moving else float("nan"),
         }
         if n_f:
             err = np.linalg.norm(sim_xy[:, fv] - log_xy[fv][None], axis=-1)  # [R, n_f]

@@ -14,18 +14,13 @@ import os
 from pathlib import Path
 
 import pytest
-from harness_fixtures import write_shards
+from harness_fixtures import rollout_bytes, write_shards
 
 from niva.jobs.rollout_writer import run_rollouts
 from niva.wosac.rollout_folder import TIMING_FILE, read_timing
 from niva.wosac.scoring import RECORD_CRC, ScoreStore
-from niva.wosac.submission import list_rollout_files
 
 KW = {"num_rollouts": 2, "progress": False, "batch_size": 2}
-
-
-def _bytes(folder):
-    return {p.name: p.read_bytes() for p in list_rollout_files(folder / "rollouts")}
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +34,7 @@ def shards(tmp_path_factory):
 def reference(tmp_path_factory, shards):
     out = tmp_path_factory.mktemp("reference")
     run_rollouts("constant-velocity", shards, out, **KW)
-    return _bytes(out)
+    return rollout_bytes(out)
 
 
 def _warnings(caplog, logger="niva.wosac.rollout_folder"):
@@ -57,7 +52,7 @@ def test_cut_rollout_file_is_redone_and_named(tmp_path, shards, reference, caplo
     message = f"{victim} is damaged (5000 bytes, expected {full}): redoing it"
     assert _warnings(caplog) == [message] and resumed.damaged == [message]
     assert (resumed.simulated, resumed.skipped) == (1, 3)
-    assert _bytes(tmp_path) == reference  # redone byte for byte
+    assert rollout_bytes(tmp_path) == reference  # redone byte for byte
     assert read_timing(tmp_path)["s0_1"]["bytes"] == full
 
 
@@ -71,7 +66,7 @@ def test_same_length_corruption_is_caught_by_the_checksum(tmp_path, shards, refe
         resumed = run_rollouts("constant-velocity", shards, tmp_path, **KW)
     [message] = _warnings(caplog)
     assert message.startswith(f"{victim} is damaged ({len(data)} bytes, crc32 ") and message.endswith(": redoing it")
-    assert resumed.simulated == 1 and _bytes(tmp_path) == reference
+    assert resumed.simulated == 1 and rollout_bytes(tmp_path) == reference
 
 
 def test_files_without_a_checksum_are_parsed(tmp_path, shards, reference, caplog):
@@ -88,7 +83,7 @@ def test_files_without_a_checksum_are_parsed(tmp_path, shards, reference, caplog
         resumed = run_rollouts("constant-velocity", shards, tmp_path, **KW)
     [message] = _warnings(caplog)
     assert message.startswith(f"{victim} is damaged ({size - 100} bytes, ") and message.endswith(": redoing it")
-    assert (resumed.simulated, resumed.skipped) == (1, 3) and _bytes(tmp_path) == reference
+    assert (resumed.simulated, resumed.skipped) == (1, 3) and rollout_bytes(tmp_path) == reference
 
 
 def test_intact_resume_changes_nothing(tmp_path, shards, reference, caplog):
@@ -98,7 +93,7 @@ def test_intact_resume_changes_nothing(tmp_path, shards, reference, caplog):
         resumed = run_rollouts("constant-velocity", shards, tmp_path, **KW)
     assert (resumed.simulated, resumed.skipped, resumed.damaged) == (0, 4, []) and not _warnings(caplog)
     assert {p.name: p.read_bytes() for p in (tmp_path / "rollouts").iterdir()} == before
-    assert _bytes(tmp_path) == reference
+    assert rollout_bytes(tmp_path) == reference
 
 
 # ---------------------------------------------------------------------------------------------------- scores

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from harness_fixtures import write_shards
+from harness_fixtures import rollout_bytes, write_shards
 from scenario_builder import FUTURE_SENTINEL, history_only, two_lane_scenario
 
 from niva.data.scenario import scenario_from_proto
@@ -17,7 +17,7 @@ from niva.sim.policy import Policy
 from niva.sim.registry import available_policies, get_policy
 from niva.sim.runner import simulate_batch
 from niva.wosac.rollout_folder import read_timing
-from niva.wosac.submission import from_scenario_rollouts, list_rollout_files, read_scenario_rollouts
+from niva.wosac.submission import from_scenario_rollouts, read_scenario_rollouts
 
 
 class SpyPolicy(Policy):
@@ -117,10 +117,6 @@ def test_log_replay_copies_the_log_like_the_official_oracle():
         build_batch([scenario_from_proto(history_only(proto))], [0], include_future=True)
 
 
-def _bytes(out_dir):
-    return {p.name: p.read_bytes() for p in list_rollout_files(out_dir / "rollouts")}
-
-
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     root = tmp_path_factory.mktemp("data")
@@ -133,7 +129,7 @@ def test_rollouts_do_not_depend_on_batching_or_workers(tmp_path, shards):
     run_rollouts("constant-velocity", shards, tmp_path / "a", batch_size=1, **kw)
     run_rollouts("constant-velocity", shards, tmp_path / "b", batch_size=4, workers=2, **kw)
     run_rollouts("constant-velocity", shards, tmp_path / "c", seed=1, batch_size=4, **kw)
-    a, b, c = _bytes(tmp_path / "a"), _bytes(tmp_path / "b"), _bytes(tmp_path / "c")
+    a, b, c = rollout_bytes(tmp_path / "a"), rollout_bytes(tmp_path / "b"), rollout_bytes(tmp_path / "c")
     assert len(a) == 6 and a == b
     assert all(a[k] != c[k] for k in a)  # another seed, other noise
     traj = from_scenario_rollouts(read_scenario_rollouts(tmp_path / "a" / "rollouts" / "s0_0.binproto")).trajectory
@@ -158,13 +154,13 @@ class ExplodingPolicy(ConstantVelocityPolicy):
 def test_resume_after_a_crash_skips_what_is_done(tmp_path, shards):
     with pytest.raises(RuntimeError, match="killed"):
         run_rollouts(ExplodingPolicy(fail_after=2), shards, tmp_path, batch_size=2, progress=False, num_rollouts=2)
-    done = _bytes(tmp_path)
+    done = rollout_bytes(tmp_path)
     assert len(done) == 3  # shard 0 (a batch of two, then one) made it to disk, shard 1 crashed
     assert not [p for p in (tmp_path / "rollouts").iterdir() if ".tmp" in p.name]  # no partial files
     resumed = run_rollouts(ExplodingPolicy(fail_after=99), shards, tmp_path, batch_size=2, progress=False,
                            num_rollouts=2)
     assert (resumed.simulated, resumed.skipped) == (3, 3)
-    after = _bytes(tmp_path)
+    after = rollout_bytes(tmp_path)
     assert len(after) == 6 and all(after[k] == v for k, v in done.items())
     timing = read_timing(tmp_path)
     assert set(timing) == {p[: -len(".binproto")] for p in after}
@@ -183,7 +179,7 @@ def test_max_scenarios_takes_the_first_in_data_order(tmp_path, shards):
     s = run_rollouts("constant-velocity", shards, tmp_path, max_scenarios=4, workers=2, progress=False,
                      num_rollouts=2)
     assert s.simulated == 4 and s.scenario_ids == ["s0_0", "s0_1", "s0_2", "s1_0"]
-    assert sorted(_bytes(tmp_path)) == ["s0_0.binproto", "s0_1.binproto", "s0_2.binproto", "s1_0.binproto"]
+    assert sorted(rollout_bytes(tmp_path)) == ["s0_0.binproto", "s0_1.binproto", "s0_2.binproto", "s1_0.binproto"]
 
 
 def test_registry():
