@@ -19,6 +19,8 @@ from niva.sim.rollouts import Rollouts
 TYPE_NAMES = {0: "unset", 1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
 STATIONARY_SPEED = 0.3  # m/s: the fastest a "stationary" agent's history may move (tracker jitter is ~0.1 m/s)
 STAYS_PUT = 0.5  # m: the farthest a logged agent that "stays put" moves from its position at "now"
+STALLED = 0.5  # m/s: a rollout slower than this at the log's last step has stalled ...
+STILL_MOVING = 2.0  # m/s: ... where the log is faster than this (a rule's or the model's stop the log does not make)
 DT = 0.1
 
 
@@ -91,7 +93,9 @@ def agent_rows(arrays: ScenarioArrays, rollouts: Rollouts) -> list[dict[str, Any
             lv = np.concatenate([[True], fv])
             lxy = np.concatenate([p0[None], log_xy], 0)
             ok = lv[1:] & lv[:-1]
-            log_speed = np.linalg.norm(np.diff(lxy, axis=0), axis=-1)[ok] / DT
+            log_step_speed = np.linalg.norm(np.diff(lxy, axis=0), axis=-1) / DT  # [80]: step k from k-1
+            log_speed = log_step_speed[ok]
+            moving_at_end = bool(ok[last]) and float(log_step_speed[last]) > STILL_MOVING
             row.update({
                 "ade": float(ade.mean()),
                 "min_ade": float(ade.min()),
@@ -100,6 +104,8 @@ def agent_rows(arrays: ScenarioArrays, rollouts: Rollouts) -> list[dict[str, Any
                 "log_final_displacement": float(log_disp[-1]),
                 "log_mean_speed": float(log_speed.mean()) if len(log_speed) else float("nan"),
                 "log_turn_abs": float(abs(_unwrap_turn(np.concatenate([[tr.heading[i, now]], log_h[fv]])))),
+                "log_moving_at_end": moving_at_end,
+                "sim_stalled_fraction": float((sim_speed[:, last] < STALLED).mean()) if moving_at_end else None,
             })
         rows.append(row)
     return rows
@@ -132,6 +138,7 @@ def summarise(rows: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
             "sim_turn_abs": _mean(rs, "sim_turn_abs"),
             "sim_loop_fraction": _mean(rs, "sim_loop_fraction"),
             "sim_max_yaw_rate_median": _mean(rs, "sim_max_yaw_rate"),
+            "stalled": _mean(rs, "sim_stalled_fraction"),
             "stationary_agents": len(still),
             "stationary_sim_final_displacement": _mean(still, "sim_final_displacement"),
         }
@@ -153,8 +160,9 @@ def diagnose_markdown(doc: Mapping[str, Any], title: str = "") -> str:
     """The per-type table of :func:`diagnose` as Markdown."""
     cols = [("agents", "agents", "{:d}"), ("min_ade", "minADE m", "{:.2f}"), ("ade", "ADE m", "{:.2f}"),
             ("log_mean_speed", "log speed", "{:.2f}"), ("sim_mean_speed", "sim speed", "{:.2f}"),
-            ("log_turn_abs", "log |turn| rad", "{:.2f}"), ("sim_turn_abs", "sim |turn| rad", "{:.2f}"),
-            ("sim_loop_fraction", "loops", "{:.3f}"), ("stationary_agents", "stationary", "{:d}"),
+            ("log_turn_abs", "log abs turn rad", "{:.2f}"), ("sim_turn_abs", "sim abs turn rad", "{:.2f}"),
+            ("sim_loop_fraction", "loops", "{:.3f}"), ("stalled", "stalled", "{:.3f}"),
+            ("stationary_agents", "stationary", "{:d}"),
             ("stationary_sim_final_displacement", "stationary drift m", "{:.2f}")]
     lines = [f"### {title}" if title else "### Where the rollouts differ from the log, per agent type", "",
              "| type | " + " | ".join(c[1] for c in cols) + " |", "|---|" + "---|" * len(cols)]
@@ -163,7 +171,9 @@ def diagnose_markdown(doc: Mapping[str, Any], title: str = "") -> str:
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", f"stationary: max history speed < {doc['stationary_speed_m_s']} m/s and the log stays within "
               f"{doc['stays_put_m']} m of its position at the current step; drift = the rollouts' mean final "
-              "displacement from that position. loops: share of rollouts turning more than pi in total.", ""]
+              "displacement from that position. loops: share of rollouts turning more than pi in total. stalled: "
+              f"share of the rollouts slower than {STALLED} m/s at the log's last step, over agents the log has "
+              f"faster than {STILL_MOVING} m/s there.", ""]
     return "\n".join(lines)
 
 

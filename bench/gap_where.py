@@ -1,0 +1,140 @@
+"""Where the safety gap holds vehicles back: per held step, who the leader is; per rollout, what it costs in speed.
+
+    python bench/gap_where.py reports/eval-val/niva/rollouts [--data data/synth/validation/*.tfrecord-*] [--max 64]
+
+Read from the rollouts alone (no sampler instrumentation): a kinematic agent (vehicle, cyclist) is *held* at a
+step where the nearest agent ahead in its corridor (``niva.data.features.nearest_leader``, the rule's own test)
+sits at the rule's bumper gap (``--gap`` +- 0.15 m). Held steps are split by the leader's relative heading (same
+way, oncoming, crossing), whether it stands (< 0.5 m/s), whether the two hold each other (a deadlock: each is the
+other's leader) and whether the follower in the log had a leader within 5 m at that step too (a queue the log
+also has). Per vehicle rollout the mean speed over the log's valid future steps is set against the log's, split by
+rollouts that were ever held and those that never were: what minADE pays for the rule.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+TYPES = {1: "vehicle", 2: "pedestrian", 3: "cyclist"}
+T0 = 11  # first simulated step of the 91
+
+
+def _speed(xyzh: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-step speed m/s [..., 91] (step t from t-1) and its validity."""
+    d = (xyzh[..., 1:, :2] - xyzh[..., :-1, :2]).norm(dim=-1) / 0.1
+    ok = valid[..., 1:] & valid[..., :-1]
+    z = torch.zeros_like(d[..., :1])
+    return torch.cat([z, d], -1), torch.cat([torch.zeros_like(ok[..., :1]), ok], -1)
+
+
+def main() -> int:
+    from niva.data.features import nearest_leader
+    from niva.data.womd import expand_paths, read_scenarios
+    from niva.wosac.fast.batch import collate
+    from niva.wosac.fast.prepare import prepare
+    from niva.wosac.fast.scoring import compute_features
+    from niva.wosac.submission import read_scenario_rollouts, rollout_path
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("rollouts", type=Path, help="folder of <scenario_id>.binproto")
+    ap.add_argument("--data", default=str(ROOT / "data/synth/validation/*.tfrecord-*"))
+    ap.add_argument("--max", type=int, default=64, help="scenarios")
+    ap.add_argument("--gap", type=float, default=2.0, help="the rule's bumper gap, m")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    held = collections.Counter()
+    stuck_why = collections.Counter()
+    rollouts: dict[str, list] = collections.defaultdict(list)  # (log speed, sim speed, ever held, stuck at end)
+    for k, scenario in enumerate(read_scenarios(expand_paths(args.data))):
+        if k >= args.max:
+            break
+        path = rollout_path(args.rollouts, scenario.scenario_id)
+        if not path.is_file():
+            continue
+        prepared = prepare(scenario, read_scenario_rollouts(path))
+        b = collate([prepared])
+        type_of = {t.id: t.object_type for t in scenario.tracks}
+        kinds = torch.tensor([type_of[int(i)] for i in prepared.object_id])  # evaluated objects first
+        pose = b.xyzh[0][..., [0, 1, 2, 3]].double()  # [A, N, 91, 4]
+        valid = b.valid[0] & b.object_mask[0][None, :, None]
+        A, N = pose.shape[:2]
+        size = b.lwh[0][:, T0 - 1].double()[None].expand(A, N, 3)  # length, width, height at the current step
+        has, gap, j = nearest_leader(pose, valid, size)  # [A, 91, N]
+        speed, sok = _speed(pose, valid)  # [A, N, 91]
+        n_eval = prepared.n_eval
+        edge = compute_features(b).distance_to_road_edge[0]  # [A, evaluated, 80] (> 0: off the road)
+        heading = pose[..., 3]  # [A, N, 91]
+        for a in range(1, A):
+            for n in range(N):
+                if int(kinds[n]) not in (1, 3):
+                    continue
+                steps = range(T0, 91)
+                ever = False
+                for t in steps:
+                    if not (bool(valid[a, n, t]) and bool(has[a, t, n])):
+                        continue
+                    g = float(gap[a, t, n])
+                    if abs(g - args.gap) > 0.15:
+                        continue
+                    ever = True
+                    m = int(j[a, t, n])
+                    dh = abs(math.remainder(float(heading[a, m, t] - heading[a, n, t]), 2 * math.pi))
+                    rel = "same" if dh < math.pi / 4 else "oncoming" if dh > 3 * math.pi / 4 else "crossing"
+                    stands = "stands" if float(speed[a, m, t]) < 0.5 else "moves"
+                    mutual = bool(has[a, t, m]) and int(j[a, t, m]) == n
+                    log_queue = bool(valid[0, n, t]) and bool(has[0, t, n]) and float(gap[0, t, n]) < 5.0
+                    lead_kind = TYPES.get(int(kinds[m]), "other")
+                    held[("all",)] += 1
+                    held[("rel", rel, stands)] += 1
+                    held[("leader", lead_kind)] += 1
+                    held[("mutual", mutual)] += 1
+                    held[("log queues too", log_queue)] += 1
+                if int(kinds[n]) != 1 or n >= n_eval:
+                    continue
+                lv = sok[0, n, T0:] & valid[0, n, T0:]
+                sv = lv & sok[a, n, T0:]
+                if int(sv.sum()) < 5:
+                    continue
+                log_v = float(speed[0, n, T0:][sv].mean())
+                sim_v = float(speed[a, n, T0:][sv].mean())
+                last = int(torch.nonzero(sv)[-1]) + T0
+                stuck = float(speed[a, n, last]) < 0.5 and float(speed[0, n, last]) > 2.0
+                rollouts["vehicle"].append((log_v, sim_v, ever, stuck))
+                if stuck:  # what stops it: a leader at the gap, a road edge within 0.3 m, or neither (the model)
+                    behind = bool(has[a, last, n]) and float(gap[a, last, n]) < args.gap + 0.5
+                    at_edge = float(edge[a, n, last - T0]) > -0.3
+                    why = "behind a leader" if behind else "at a road edge" if at_edge else "neither"
+                    stuck_why[why] += 1
+    total = held[("all",)]
+    print(f"held steps (kinematic agents at the {args.gap} m gap): {total}")
+    for key in sorted(k for k in held if k != ("all",)):
+        print(f"  {' / '.join(map(str, key)):32s} {held[key] / max(total, 1):.3f}")
+    r = np.array(rollouts["vehicle"], dtype=float)
+    if len(r):
+        log_v, sim_v, ever, stuck = r.T
+        ever, stuck = ever.astype(bool), stuck.astype(bool)
+        deficit = log_v - sim_v
+        print(f"vehicle rollouts {len(r)}: log {log_v.mean():.2f} m/s, sim {sim_v.mean():.2f} m/s "
+              f"(deficit {deficit.mean():.2f})")
+        for name, m in (("ever held", ever), ("never held", ~ever)):
+            print(f"  {name:10s} share {m.mean():.3f}  log {log_v[m].mean():.2f}  sim {sim_v[m].mean():.2f}  "
+                  f"deficit {deficit[m].mean():.2f}  share of the total deficit "
+                  f"{deficit[m].sum() / max(deficit.sum(), 1e-9):.2f}")
+        print(f"  stuck at the end (sim < 0.5 m/s where the log > 2): {stuck.mean():.3f} of the rollouts, "
+              f"{ever[stuck].mean() if stuck.any() else 0:.2f} of them ever held; at the end "
+              + ", ".join(f"{w} {c / max(sum(stuck_why.values()), 1):.2f}" for w, c in stuck_why.most_common()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
