@@ -39,11 +39,10 @@ def _speed(xyzh: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch
 
 def main() -> int:
     from niva.data.features import nearest_leader
-    from niva.data.womd import expand_paths, read_scenarios
     from niva.wosac.fast.batch import collate
     from niva.wosac.fast.prepare import prepare
     from niva.wosac.fast.scoring import compute_features
-    from niva.wosac.submission import read_scenario_rollouts, rollout_path
+    from niva.wosac.rollout_folder import logged_with_rollouts
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("rollouts", type=Path, help="folder of <scenario_id>.binproto")
@@ -55,13 +54,8 @@ def main() -> int:
     held = collections.Counter()
     stuck_why = collections.Counter()
     rollouts: dict[str, list] = collections.defaultdict(list)  # (log speed, sim speed, ever held, stuck at end)
-    for k, scenario in enumerate(read_scenarios(expand_paths(args.data))):
-        if k >= args.max:
-            break
-        path = rollout_path(args.rollouts, scenario.scenario_id)
-        if not path.is_file():
-            continue
-        prepared = prepare(scenario, read_scenario_rollouts(path))
+    for scenario, scenario_rollouts in logged_with_rollouts(args.data, args.rollouts, args.max):
+        prepared = prepare(scenario, scenario_rollouts)
         b = collate([prepared])
         type_of = {t.id: t.object_type for t in scenario.tracks}
         kinds = torch.tensor([type_of[int(i)] for i in prepared.object_id])  # evaluated objects first

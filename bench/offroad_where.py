@@ -25,11 +25,10 @@ TYPES = {1: "vehicle", 2: "pedestrian", 3: "cyclist"}
 
 
 def main() -> int:
-    from niva.data.womd import expand_paths, read_scenarios
     from niva.wosac.fast.batch import collate
     from niva.wosac.fast.prepare import prepare
     from niva.wosac.fast.scoring import compute_features
-    from niva.wosac.submission import read_scenario_rollouts, rollout_path
+    from niva.wosac.rollout_folder import logged_with_rollouts
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("rollouts", type=Path, help="folder of <scenario_id>.binproto")
@@ -38,13 +37,8 @@ def main() -> int:
     args = ap.parse_args()
     torch.set_num_threads(1)
     stats: dict[str, dict[str, list]] = collections.defaultdict(lambda: collections.defaultdict(list))
-    for k, scenario in enumerate(read_scenarios(expand_paths(args.data))):
-        if k >= args.max:
-            break
-        path = rollout_path(args.rollouts, scenario.scenario_id)
-        if not path.is_file():
-            continue
-        batch = collate([prepare(scenario, read_scenario_rollouts(path))])
+    for scenario, scenario_rollouts in logged_with_rollouts(args.data, args.rollouts, args.max):
+        batch = collate([prepare(scenario, scenario_rollouts)])
         f = compute_features(batch)
         dist, valid = f.distance_to_road_edge[0], f.valid[0]  # [samples (0 = log), evaluated, 80]
         off = (dist > 0) & valid

@@ -180,16 +180,11 @@ def diagnose_markdown(doc: Mapping[str, Any], title: str = "") -> str:
 def diagnose_run(data, rollouts_dir, max_scenarios: int | None = None) -> dict[str, Any]:
     """:func:`diagnose` of a rollout folder (``OUT/rollouts``) against the scenarios of ``data`` (paths/globs)."""
     from niva.data.scenario import scenario_from_proto
-    from niva.data.womd import expand_paths, read_scenarios
-    from niva.wosac.submission import from_scenario_rollouts, read_scenario_rollouts, rollout_path
+    from niva.wosac.rollout_folder import logged_with_rollouts
+    from niva.wosac.submission import from_scenario_rollouts
 
     scenarios, rollouts = [], {}
-    for proto in read_scenarios(expand_paths(data)):
-        path = rollout_path(rollouts_dir, proto.scenario_id)
-        if not path.is_file():
-            continue
+    for proto, ro in logged_with_rollouts(data, rollouts_dir, max_scenarios):
         scenarios.append(scenario_from_proto(proto))
-        rollouts[proto.scenario_id] = from_scenario_rollouts(read_scenario_rollouts(path))
-        if max_scenarios is not None and len(scenarios) >= max_scenarios:
-            break
+        rollouts[proto.scenario_id] = from_scenario_rollouts(ro)
     return diagnose(scenarios, rollouts)

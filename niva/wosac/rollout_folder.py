@@ -17,7 +17,7 @@ import os
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from niva.wosac.submission import (
     ROLLOUT_SUFFIX,
@@ -25,6 +25,7 @@ from niva.wosac.submission import (
     TRAJECTORY_FIELDS,
     list_rollout_files,
     read_scenario_rollouts,
+    rollout_path,
 )
 
 log = logging.getLogger(__name__)
@@ -37,6 +38,22 @@ RUN_FILE = "_run.json"
 
 def rollouts_dir(out_dir: str | os.PathLike) -> Path:
     return Path(out_dir) / ROLLOUTS_SUBDIR
+
+
+def logged_with_rollouts(data, rollouts: str | os.PathLike, max_scenarios: int | None = None) -> Iterator[tuple]:
+    """``(Scenario, ScenarioRollouts)`` protos of the scenarios of ``data`` (paths/globs) that have a file in the
+    rollout folder ``rollouts``, in the data's order, at most ``max_scenarios``: what every diagnosis of a rollout
+    folder against its log reads."""
+    from niva.data.womd import expand_paths, read_scenarios
+
+    found = 0
+    for scenario in read_scenarios(expand_paths(data)):
+        if max_scenarios is not None and found >= max_scenarios:
+            return
+        path = rollout_path(rollouts, scenario.scenario_id)
+        if path.is_file():
+            found += 1
+            yield scenario, read_scenario_rollouts(path)
 
 
 def read_timing(out_or_rollouts_dir: str | os.PathLike) -> dict[str, dict[str, Any]]:

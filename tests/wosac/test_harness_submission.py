@@ -136,3 +136,20 @@ def test_metadata_missing_and_invalid_fields_are_listed(tmp_path):
     path.write_text(path.read_text() + "bogus_field: 1\n")
     with pytest.raises(MetadataError, match="unknown field"):
         load_metadata(path)
+
+
+def test_logged_with_rollouts_pairs_each_scenario_with_its_file_in_data_order(tmp_path):
+    """The reader of every diagnosis: scenarios without a rollout file are skipped, ``max_scenarios`` counts pairs."""
+    from data_fixtures import write_shard
+
+    from niva.wosac.rollout_folder import logged_with_rollouts
+
+    protos = [two_lane_scenario(sid, num_agents=4) for sid in ("s0", "s1", "s2")]
+    data = write_shard(tmp_path / "validation.tfrecord-00000-of-00001", protos)
+    folder = tmp_path / "rollouts"
+    for proto in (protos[0], protos[2]):
+        arrays = scenario_from_proto(proto)
+        export_rollouts(simulate_batch(ConstantVelocityPolicy(), build_batch([arrays], [1]), 32)[0], proto, folder)
+    pairs = list(logged_with_rollouts(str(data), folder))
+    assert [(s.scenario_id, r.scenario_id) for s, r in pairs] == [("s0", "s0"), ("s2", "s2")]
+    assert [s.scenario_id for s, _ in logged_with_rollouts(str(data), folder, max_scenarios=1)] == ["s0"]
