@@ -7,6 +7,7 @@ stages: ``tests/`` is on the children's ``sys.path`` as on the parent's.
 from __future__ import annotations
 
 import hashlib
+import textwrap
 from pathlib import Path
 
 import torch
@@ -14,6 +15,44 @@ import torch
 from niva.jobs.ablation_types import DataSet, TrainedModel
 
 SCENARIOS = [f"s{i:02d}" for i in range(8)]
+
+# Miniature versions of the three shipped jobs: a tiny model (2 optimiser steps), the generator's tiny data, 2
+# validation scenarios x 2 rollouts, the fast engine. ``{root}``: the folder the data and caches go to.
+COMMON = """
+seeds: [0]
+data: {{source: synth, synth_dir: "{root}/synth", synth_profile: tiny, cache_dir: "{root}/cache",
+        max_val_scenarios: 2, workers: 1}}
+train: {{profile: tiny, max_steps: 2, batch_size: 2, device: cpu, tensorboard: false, torch_threads: 1}}
+eval: {{rollouts: 2, engine: fast, device: cpu, warmup_scenarios: 0, torch_threads: 1}}
+profiles: {{quick: {{}}}}
+"""
+
+GRIDS = {
+    "neighbors": """
+name: neighbors
+grid: {{eval.n_map: [4, 8], eval.n_agent: [2]}}
+report: {{metrics: [realism_meta_metric, min_ade, ms_per_scenario], published: neighbors,
+          plot_x: eval.n_map, plot_series: eval.n_agent}}
+""",
+    "data_ratio": """
+name: data_ratio
+grid: {{train.data_ratio: [0.5, 1.0]}}
+report: {{metrics: [realism_meta_metric, min_ade, kinematic_metrics, interactive_metrics, map_based_metrics],
+          published: data_ratio, plot_metrics: [realism_meta_metric, min_ade]}}
+""",
+    "blocks": """
+name: blocks
+grid: {{train.n_blocks: [1, 2]}}
+report: {{metrics: [realism_meta_metric, min_ade, num_parameters, peak_train_memory_mb], published: blocks}}
+""",
+}
+
+
+def write_miniature_spec(job: str, root: Path) -> Path:
+    """``root/<job>.yaml``: the miniature spec of ``job`` (a key of ``GRIDS``) with its data under ``root``."""
+    path = Path(root) / f"{job}.yaml"
+    path.write_text(textwrap.dedent(GRIDS[job] + COMMON).format(root=root))
+    return path
 
 
 def _value(*parts: object) -> float:

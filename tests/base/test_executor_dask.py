@@ -326,25 +326,14 @@ def test_ablation_cells_on_local_cluster_match_local(tmp_path):
     """A miniature neighbourhood job (tiny NIVA model, 2 steps): its cells through local:2 give the local figures
     exactly - NIVA's rollouts built by name from the checkpoint in the Dask workers."""
     import csv
-    import textwrap
+
+    from ablation_fixtures import write_miniature_spec
 
     from niva.jobs.ablation import run_job
     from niva.jobs.ablation_spec import load_spec
     from niva.jobs.ablation_stages import RealStages
 
-    spec_path = tmp_path / "neighbors.yaml"
-    spec_path.write_text(textwrap.dedent(f"""
-        name: neighbors
-        grid: {{eval.n_map: [4, 8], eval.n_agent: [2]}}
-        report: {{metrics: [realism_meta_metric, min_ade, ms_per_scenario], published: neighbors,
-                  plot_x: eval.n_map, plot_series: eval.n_agent}}
-        seeds: [0]
-        data: {{source: synth, synth_dir: "{tmp_path}/synth", synth_profile: tiny, cache_dir: "{tmp_path}/cache",
-                max_val_scenarios: 2, workers: 1}}
-        train: {{profile: tiny, max_steps: 2, batch_size: 2, device: cpu, tensorboard: false, torch_threads: 1}}
-        eval: {{rollouts: 2, engine: fast, device: cpu, warmup_scenarios: 0, torch_threads: 1}}
-        profiles: {{quick: {{}}}}
-        """))
+    spec_path = write_miniature_spec("neighbors", tmp_path)
     spec = load_spec(spec_path)
     local = run_job(spec, tmp_path / "reports" / "local", stages=RealStages(), progress=False)
     import shutil

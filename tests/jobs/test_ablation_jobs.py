@@ -11,46 +11,16 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import textwrap
 from pathlib import Path
 
 import pytest
+from ablation_fixtures import GRIDS, write_miniature_spec
 
 from niva.jobs.ablation import plan_cells, run_job
 from niva.jobs.ablation_spec import load_spec
 from niva.jobs.ablation_stages import RealStages
 
 OUTPUTS = ("results.csv", "table.md", "table.tex", "provenance.json")
-
-COMMON = """
-seeds: [0]
-data: {{source: synth, synth_dir: "{root}/synth", synth_profile: tiny, cache_dir: "{root}/cache",
-        max_val_scenarios: 2, workers: 1}}
-train: {{profile: tiny, max_steps: 2, batch_size: 2, device: cpu, tensorboard: false, torch_threads: 1}}
-eval: {{rollouts: 2, engine: fast, device: cpu, warmup_scenarios: 0, torch_threads: 1}}
-profiles: {{quick: {{}}}}
-"""
-
-GRIDS = {
-    "neighbors": """
-name: neighbors
-grid: {{eval.n_map: [4, 8], eval.n_agent: [2]}}
-report: {{metrics: [realism_meta_metric, min_ade, ms_per_scenario], published: neighbors,
-          plot_x: eval.n_map, plot_series: eval.n_agent}}
-""",
-    "data_ratio": """
-name: data_ratio
-grid: {{train.data_ratio: [0.5, 1.0]}}
-report: {{metrics: [realism_meta_metric, min_ade, kinematic_metrics, interactive_metrics, map_based_metrics],
-          published: data_ratio, plot_metrics: [realism_meta_metric, min_ade]}}
-""",
-    "blocks": """
-name: blocks
-grid: {{train.n_blocks: [1, 2]}}
-report: {{metrics: [realism_meta_metric, min_ade, num_parameters, peak_train_memory_mb], published: blocks}}
-""",
-}
-
 
 class CountingStages(RealStages):
     """The real stages, counting how often each one runs (to check what resume skips)."""
@@ -72,10 +42,8 @@ class CountingStages(RealStages):
 def workspace(tmp_path_factory):
     root = tmp_path_factory.mktemp("ablations")
     specs = {}
-    for job, grid in GRIDS.items():
-        path = root / f"{job}.yaml"
-        path.write_text(textwrap.dedent(grid + COMMON).format(root=root))
-        specs[job] = load_spec(path)
+    for job in GRIDS:
+        specs[job] = load_spec(write_miniature_spec(job, root))
     return root, specs
 
 
