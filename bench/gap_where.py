@@ -25,7 +25,6 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-TYPES = {1: "vehicle", 2: "pedestrian", 3: "cyclist"}
 T0 = 11  # first simulated step of the 91
 
 
@@ -39,6 +38,7 @@ def _speed(xyzh: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch
 
 def main() -> int:
     from niva.data.features import nearest_leader
+    from niva.wosac.diagnose import STALLED, STILL_MOVING, TYPE_NAMES
     from niva.wosac.fast.batch import collate
     from niva.wosac.fast.prepare import prepare
     from niva.wosac.fast.scoring import compute_features
@@ -59,7 +59,7 @@ def main() -> int:
         b = collate([prepared])
         type_of = {t.id: t.object_type for t in scenario.tracks}
         kinds = torch.tensor([type_of[int(i)] for i in prepared.object_id])  # evaluated objects first
-        pose = b.xyzh[0][..., [0, 1, 2, 3]].double()  # [A, N, 91, 4]
+        pose = b.xyzh[0].double()  # [A, N, 91, 4]: x, y, z, heading
         valid = b.valid[0] & b.object_mask[0][None, :, None]
         A, N = pose.shape[:2]
         size = b.lwh[0][:, T0 - 1].double()[None].expand(A, N, 3)  # length, width, height at the current step
@@ -72,9 +72,8 @@ def main() -> int:
             for n in range(N):
                 if int(kinds[n]) not in (1, 3):
                     continue
-                steps = range(T0, 91)
                 ever = False
-                for t in steps:
+                for t in range(T0, 91):
                     if not (bool(valid[a, n, t]) and bool(has[a, t, n])):
                         continue
                     g = float(gap[a, t, n])
@@ -87,7 +86,7 @@ def main() -> int:
                     stands = "stands" if float(speed[a, m, t]) < 0.5 else "moves"
                     mutual = bool(has[a, t, m]) and int(j[a, t, m]) == n
                     log_queue = bool(valid[0, n, t]) and bool(has[0, t, n]) and float(gap[0, t, n]) < 5.0
-                    lead_kind = TYPES.get(int(kinds[m]), "other")
+                    lead_kind = TYPE_NAMES.get(int(kinds[m]), "other")
                     held[("all",)] += 1
                     held[("rel", rel, stands)] += 1
                     held[("leader", lead_kind)] += 1
@@ -102,7 +101,7 @@ def main() -> int:
                 log_v = float(speed[0, n, T0:][sv].mean())
                 sim_v = float(speed[a, n, T0:][sv].mean())
                 last = int(torch.nonzero(sv)[-1]) + T0
-                stuck = float(speed[a, n, last]) < 0.5 and float(speed[0, n, last]) > 2.0
+                stuck = float(speed[a, n, last]) < STALLED and float(speed[0, n, last]) > STILL_MOVING
                 rollouts["vehicle"].append((log_v, sim_v, ever, stuck))
                 if stuck:  # what stops it: a leader at the gap, a road edge within 0.3 m, or neither (the model)
                     behind = bool(has[a, last, n]) and float(gap[a, last, n]) < args.gap + 0.5
@@ -124,7 +123,8 @@ def main() -> int:
             print(f"  {name:10s} share {m.mean():.3f}  log {log_v[m].mean():.2f}  sim {sim_v[m].mean():.2f}  "
                   f"deficit {deficit[m].mean():.2f}  share of the total deficit "
                   f"{deficit[m].sum() / max(deficit.sum(), 1e-9):.2f}")
-        print(f"  stuck at the end (sim < 0.5 m/s where the log > 2): {stuck.mean():.3f} of the rollouts, "
+        print(f"  stuck at the end (sim < {STALLED} m/s where the log > {STILL_MOVING}): {stuck.mean():.3f} of the "
+              f"rollouts, "
               f"{ever[stuck].mean() if stuck.any() else 0:.2f} of them ever held; at the end "
               + ", ".join(f"{w} {c / max(sum(stuck_why.values()), 1):.2f}" for w, c in stuck_why.most_common()))
     return 0

@@ -21,10 +21,9 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-TYPES = {1: "vehicle", 2: "pedestrian", 3: "cyclist"}
-
 
 def main() -> int:
+    from niva.wosac.diagnose import TYPE_NAMES
     from niva.wosac.fast.batch import collate
     from niva.wosac.fast.prepare import prepare
     from niva.wosac.fast.scoring import compute_features
@@ -43,7 +42,7 @@ def main() -> int:
         dist, valid = f.distance_to_road_edge[0], f.valid[0]  # [samples (0 = log), evaluated, 80]
         off = (dist > 0) & valid
         for e in range(int(batch.eval_mask[0].sum())):
-            s = stats[TYPES.get(int(batch.eval_type[0, e]), "other")]
+            s = stats[TYPE_NAMES.get(int(batch.eval_type[0, e]), "other")]
             log_off = bool(off[0, e].any())
             sim_off = off[1:, e].any(-1).numpy()
             s["log"].append(log_off)
