@@ -69,7 +69,7 @@ def model_fingerprint(spec: AblationSpec, cell: Cell) -> dict[str, Any]:
         data.pop(not_training)
     config = niva_config_for(spec, cell)
     fingerprint: dict[str, Any] = {
-        "config": json.loads(json.dumps(dataclasses.asdict(config), default=list)),
+        "config": json.loads(json.dumps(config.hashed_fields())),
         "data_ratio": float(cell.values("train").get("data_ratio", 1.0)),
         "data": data,
         "device": spec.train.device,

@@ -174,7 +174,7 @@ def _bar(total, desc, enabled):
 
 
 def _settings_for(settings: StudySettings, model, fp: str) -> dict:
-    return {"model": fp, "data": data_fingerprint(settings.data), "seed": settings.seed,
+    return {"model": fp, "data": data_fingerprint(settings.data), "seed": settings.seed, "agent_table": 2,
             "min_future_steps": settings.min_future_steps, "max_scenarios": settings.max_scenarios}
 
 
@@ -190,6 +190,7 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
         forced_measures,
         intention_measures,
         style_measures,
+        supervised_style_prediction,
         sweep_measures_summary,
     )
     from niva.sim.control_study import (
@@ -285,13 +286,15 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
         doc["reference_intention_nmi_log_classifier"] = im["reference"]
         doc["intention_nmi"]["baseline"] = {k: im["baseline"][k] for k in ("value", "ci95", "n", "name")}
     if "style" in settings.stages and np.isfinite(val.true_style).any():
-        sm = style_measures(val, fit, n_boot, seed)
+        sm = style_measures(val, fit, n_boot, seed, supervised_style_prediction(train, val, seed))
         primary = sm["direction_true_style"] or sm["direction_speed"]
         doc["style_spearman"] = {**primary, "direction": "direction_true_style" if sm["direction_true_style"]
                                  else "direction_speed"}
         doc["style_spearman_speed_direction"] = sm["direction_speed"]
         doc["baseline_style_spearman_mean_speed"] = sm["baseline"]
         doc["style_spearman"]["baseline"] = {k: sm["baseline"][k] for k in ("value", "ci95", "n", "name")}
+        if sm["reference_supervised"] is not None:
+            doc["reference_style_spearman_supervised"] = sm["reference_supervised"]
     if has_truth:
         doc["classifier_check"] = classifier_check(val)
 
@@ -609,6 +612,8 @@ def table_markdown(doc: dict) -> str:
             f"mean logged speed {_fmt(b)}" if b else "-", "style_spearman")
     row("style Spearman, w = the speed direction (training vehicles)", doc.get("style_spearman_speed_direction"),
         f"mean logged speed {_fmt(b)}" if b else "-")
+    row("(reference) style Spearman of boosted trees on the log's summaries, fitted to the true style (training)",
+        doc.get("reference_style_spearman_supervised"))
     f = doc.get("forced_intention_success")
     if f:
         row("forced intention: rollouts performing the mapped manoeuvre", f,

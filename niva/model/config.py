@@ -26,6 +26,12 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 
 
 
+# Fields added after models were trained and cached under a hash of the whole config (the shipped checkpoint's
+# provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
+# default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
+HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight"})
+
+
 class ConfigError(ValueError, NivaError):
     """A NIVA config (YAML, profile or override) that names an unknown field or an impossible value."""
 
@@ -116,6 +122,10 @@ class NivaConfig:
     # copy of the most used one (k-means style splitting, Niva.reset_dead_intentions); 0 = off (the paper).
     intention_reset_every: int = 0
     estep_use_prior: bool = False  # [choice] q(z) = softmax(loglik) as the spec; True adds log pi.
+    # [choice beyond the paper] the goal lever (niva.model.goals): the E-step adds this weight times the log-density
+    # of the agent's logged end pose under each intention's goal (a head on the history and map, trained on the
+    # assigned intention's goal), so intentions sort agents by where they go; 0 = the paper's E-step.
+    estep_goal_weight: float = 0.0
     open_loop_nll_weight: float = 0.0  # [choice] extra weight on the open-loop prior NLL (spec: 0).
     batch_size: int = 12  # scenarios per optimiser step, over all processes (paper: 12 on 4 GPUs).
     lr: float = 2e-4
@@ -151,6 +161,8 @@ class NivaConfig:
             raise ConfigError(f"finetune_target must be 'best' or 'recovery', got {self.finetune_target!r}")
         if self.sample_noise not in ("fixed", "fresh"):
             raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
+        if self.estep_goal_weight < 0:
+            raise ConfigError(f"estep_goal_weight must be >= 0 (0 = the paper's E-step), got {self.estep_goal_weight}")
         if self.intention_prior not in ("global", "conditional"):
             raise ConfigError(f"intention_prior must be 'global' (paper) or 'conditional', "
                               f"got {self.intention_prior!r}")
@@ -170,6 +182,11 @@ class NivaConfig:
     def to_dict(self) -> dict[str, Any]:
         return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
                 for f in dataclasses.fields(self)}
+
+    def hashed_fields(self) -> dict[str, Any]:
+        """``to_dict`` less the :data:`HASH_OPTIONAL_FIELDS` that hold their defaults: what a fingerprint hashes."""
+        return {k: v for k, v in self.to_dict().items()
+                if k not in HASH_OPTIONAL_FIELDS or v != _FIELD_DEFAULTS[k]}
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "NivaConfig":
@@ -218,6 +235,9 @@ class NivaConfig:
         if name == "tiny":
             return cls(**TINY_PROFILE)
         raise ConfigError(f"unknown profile {name!r}; choose paper, cpu or tiny")
+
+
+_FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(NivaConfig)}
 
 
 def _field_values(values: Mapping[str, Any]) -> dict[str, Any]:

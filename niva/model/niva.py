@@ -43,7 +43,7 @@ All attention is over *gathered* neighbours [P, k, D]: memory is linear in agent
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
@@ -74,6 +74,7 @@ from niva.model.actions import (
 )
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
+from niva.model.goals import GOAL_DIM, goal_log_likelihood, goal_target, kmeans_anchors
 from niva.model.neighbours import (
     MapCandidates,
     build_candidates,
@@ -283,14 +284,18 @@ class TemporalBlock(nn.Module):
         return x + self.mlp(self.ln2(x))
 
 
-class IntentionPrior(nn.Module):
-    """``p(z | O_<=Th, M)`` [choice beyond the paper, ``intention_prior="conditional"``]: the agent's token at its
-    last observed step attends to its ``n_map`` nearest map/signal tokens, then an MLP gives K logits. Why: with
-    the paper's global ``pi`` an agent on a straight road draws "turn left" as often as one at a junction, and the
-    sampled intention then steers it off the road. The output layer starts at zero (a uniform prior;
-    ``Niva.initialize_weights``)."""
+class MapQueryHead(nn.Module):
+    """A per-agent head on what the agent has seen by "now": its token at its last observed step attends to its
+    ``n_map`` nearest map/signal tokens, then an MLP gives ``n_out`` numbers. Two uses [choices beyond the paper]:
 
-    def __init__(self, cfg: NivaConfig):
+    - the conditional intention prior ``p(z | O_<=Th, M)`` (``intention_prior="conditional"``, K logits). Why:
+      with the paper's global ``pi`` an agent on a straight road draws "turn left" as often as one at a junction,
+      and the sampled intention then steers it off the road. Its output layer starts at zero (a uniform prior;
+      ``Niva.initialize_weights``);
+    - the goal head (``estep_goal_weight > 0``, ``niva.model.goals``): per intention the mean and log-variance
+      of where the agent ends up, which the E-step scores."""
+
+    def __init__(self, cfg: NivaConfig, n_out: int):
         super().__init__()
         d = cfg.d_model
         self.query = nn.Parameter(torch.zeros(d))
@@ -298,10 +303,10 @@ class IntentionPrior(nn.Module):
         self.kv = nn.LayerNorm(d)
         self.attn = RelativeAttention(d, cfg.n_heads, cfg.dropout)
         self.ln_out = nn.LayerNorm(d)
-        self.mlp = MLP(d, int(cfg.mlp_ratio * d), cfg.num_intentions)
+        self.mlp = MLP(d, int(cfg.mlp_ratio * d), n_out)
 
     def forward(self, token, table, idx, rel, mask):
-        """``token`` [B,N,D]; map key table [B,R,D] with indices [B,N,1,k], rel [B,N,1,k,D], mask -> logits [B,N,K]."""
+        """``token`` [B,N,D]; map key table [B,R,D] with indices [B,N,1,k], rel [B,N,1,k,D], mask -> [B,N,n_out]."""
         keys = gather_rows(self.kv(table), idx)[:, :, 0]
         x = token + self.attn(self.ln(token) + self.query, keys, rel[:, :, 0], mask[:, :, 0])
         return self.mlp(self.ln_out(x))
@@ -431,7 +436,8 @@ class Niva(nn.Module):
         self.rel_recognition = RelativeEncoding(cfg)
         self.intention = nn.Embedding(cfg.num_intentions, d)  # the learned codebook of z
         self.intention_logits = nn.Parameter(torch.zeros(cfg.num_intentions))  # log pi (normalised in use)
-        self.intention_cond = IntentionPrior(cfg) if cfg.intention_prior == "conditional" else None
+        self.intention_cond = (MapQueryHead(cfg, cfg.num_intentions) if cfg.intention_prior == "conditional"
+                               else None)
         self.temporal = nn.ModuleList([TemporalBlock(cfg) for _ in range(cfg.n_temporal_layers)])
         self.ln_prior = nn.LayerNorm(d)
         self.head_mu_hat = nn.Linear(d, d)
@@ -451,6 +457,13 @@ class Niva(nn.Module):
         self.register_buffer("action_scale", torch.tensor(cfg.action_scale, dtype=torch.float32), persistent=False)
         # agents the E-step gave each intention since the last dead-code check (cfg.intention_reset_every)
         self.register_buffer("intention_usage", torch.zeros(cfg.num_intentions), persistent=False)
+        # the goal lever (niva.model.goals): built last, on a forked random stream, and initialised last, so every
+        # other parameter draws exactly as without it
+        self.goal_head = None
+        if cfg.estep_goal_weight > 0:
+            with torch.random.fork_rng(devices=[]):
+                self.goal_head = MapQueryHead(cfg, cfg.num_intentions * 2 * GOAL_DIM)
+            self.register_buffer("goal_anchored", torch.zeros((), dtype=torch.bool))  # saved: a resume keeps it
         self.initialize_weights()
 
     def initialize_weights(self) -> None:
@@ -500,7 +513,35 @@ class Niva(nn.Module):
                 fc2 = self.intention_cond.mlp.fc2
                 fc2.weight[k] = fc2.weight[src]
                 fc2.bias[k] = fc2.bias[src]
+            if self.goal_head is not None:  # the copy's goal starts a little off the source's, so they split
+                fc2, width = self.goal_head.mlp.fc2, 2 * GOAL_DIM
+                rows, src_rows = slice(k * width, (k + 1) * width), slice(src * width, (src + 1) * width)
+                fc2.weight[rows] = fc2.weight[src_rows]
+                fc2.bias[rows] = fc2.bias[src_rows]
+                fc2.bias[k * width : k * width + GOAL_DIM] += 0.1 * torch.randn(GOAL_DIM, generator=generator).to(w)
         return dead
+
+    @torch.no_grad()
+    def anchor_goals(self, batches: Iterable[NivaBatch]) -> int:
+        """Start the goal head's K means apart: at the k-means centres (``niva.model.goals.kmeans_anchors``) of the
+        goals in ``batches`` (the first training batches), as the output biases; marks the model anchored (a
+        resumed run does not redo it). Returns the number of goals used (0: none, the head is left as it is).
+        Why: a fresh head gives every intention nearly the same goal, and a hard E-step then hands every agent
+        to one of them."""
+        if self.goal_head is None:
+            return 0
+        goals = []
+        for batch in batches:
+            goal, ok = goal_target(batch.pose, batch.valid, self._prior_index(batch), batch.current_index)
+            goals.append(goal[ok & batch.agent_mask])
+        found = torch.cat(goals) if goals else torch.zeros(0, GOAL_DIM)
+        if len(found) == 0:
+            return 0
+        anchors = kmeans_anchors(found, self.cfg.num_intentions)
+        bias = self.goal_head.mlp.fc2.bias.view(self.cfg.num_intentions, 2, GOAL_DIM)
+        bias[:, 0] = anchors.to(bias)
+        self.goal_anchored.fill_(True)
+        return len(found)
 
     # ------------------------------------------------------------------------------------------ small helpers
     def num_parameters(self) -> int:
@@ -925,14 +966,20 @@ class Niva(nn.Module):
 
     @torch.no_grad()
     def estep_intention(self, batch: NivaBatch, tokens: torch.Tensor, target: torch.Tensor,
-                        target_valid: torch.Tensor, log_prior: torch.Tensor | None = None) -> torch.Tensor:
+                        target_valid: torch.Tensor, log_prior: torch.Tensor | None = None,
+                        goal_ll: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """``q(z)`` [B,N,K] (spec section 6): the softmax over intentions of the open-loop log-likelihood of the
         targets (dropout off), plus ``log p(z)`` with ``cfg.estep_use_prior`` (``log_prior`` [B,N,K] when the
-        caller has it, else computed here). One definition for training (``loss``) and inference."""
+        caller has it, else computed here), plus ``cfg.estep_goal_weight`` times the goal's log-density under each
+        intention where the agent has a goal (``goal_ll``: ``goal_log_likelihood``'s pair when the caller has it).
+        One definition for training (``loss``) and inference."""
         with self._eval_mode():
             ll = self._open_loop_loglik(batch, tokens.detach(), target, target_valid)
             if self.cfg.estep_use_prior:
                 ll = ll + (self.intention_log_prior(batch, tokens=tokens) if log_prior is None else log_prior.detach())
+            if self.goal_head is not None:
+                g_ll, ok = self.goal_log_likelihood(batch, tokens=tokens) if goal_ll is None else goal_ll
+                ll = ll + self.cfg.estep_goal_weight * torch.where(ok[..., None], g_ll.detach(), 0.0)
         return torch.softmax(ll.float(), dim=-1)
 
     @contextmanager
@@ -956,13 +1003,10 @@ class Niva(nn.Module):
         first = torch.where(batch.valid, steps, torch.full_like(steps, T)).amin(-1).clamp(max=T - 1)
         return torch.where(last_before >= 0, last_before, first)
 
-    def intention_log_prior(self, batch: NivaBatch, ctx: SceneContext | None = None,
-                            tokens: torch.Tensor | None = None) -> torch.Tensor:
-        """``log p(z)`` per agent [B,N,K]: the paper's global ``log pi`` broadcast, or the conditional prior
-        ``log p(z | O_<=Th, M)`` (``intention_prior="conditional"``)."""
+    def _run_map_query_head(self, head: MapQueryHead, batch: NivaBatch, ctx: SceneContext | None,
+                            tokens: torch.Tensor | None) -> torch.Tensor:
+        """``head`` [B,N,n_out] on each agent's token at ``_prior_index`` and its nearest map/signal tokens."""
         B, N = batch.agent_mask.shape
-        if self.intention_cond is None:
-            return self.intention_prior().expand(B, N, -1)
         ctx = self.encode_context(batch) if ctx is None else ctx
         if tokens is None:
             tokens, _, _ = self._batch_tokens(batch)
@@ -973,7 +1017,32 @@ class Niva(nn.Module):
         time = (ti.to(tokens.dtype) * self.cfg.dt)[..., None]
         step = batch.current_index[:1].clamp(max=ctx.sig_valid.shape[1] - 1)
         (table, idx, rel, mask), _ = self._map_keys(ctx, pose3, time, step, self.cfg.n_map)
-        return torch.log_softmax(self.intention_cond(tok, table, idx, rel, mask).float(), dim=-1)
+        return head(tok, table, idx, rel, mask)
+
+    def intention_log_prior(self, batch: NivaBatch, ctx: SceneContext | None = None,
+                            tokens: torch.Tensor | None = None) -> torch.Tensor:
+        """``log p(z)`` per agent [B,N,K]: the paper's global ``log pi`` broadcast, or the conditional prior
+        ``log p(z | O_<=Th, M)`` (``intention_prior="conditional"``)."""
+        B, N = batch.agent_mask.shape
+        if self.intention_cond is None:
+            return self.intention_prior().expand(B, N, -1)
+        logits = self._run_map_query_head(self.intention_cond, batch, ctx, tokens)
+        return torch.log_softmax(logits.float(), dim=-1)
+
+    def goal_log_likelihood(self, batch: NivaBatch, ctx: SceneContext | None = None,
+                            tokens: torch.Tensor | None = None, goal_pose: torch.Tensor | None = None,
+                            goal_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log N(goal; m_k, v_k) [B,N,K], has_goal [B,N])`` of the goal head (``niva.model.goals``): where each
+        agent ends up (``goal_pose`` / ``goal_valid`` [B,N,T,4] / [B,N,T], default the batch's own) under each
+        intention, from what it has seen by "now". Needs ``estep_goal_weight > 0``."""
+        if self.goal_head is None:
+            raise ValueError("goal_log_likelihood needs a model with a goal head (estep_goal_weight > 0)")
+        pose = batch.pose if goal_pose is None else goal_pose
+        valid = batch.valid if goal_valid is None else goal_valid
+        goal, ok = goal_target(pose, valid, self._prior_index(batch), batch.current_index)
+        ok = ok & batch.agent_mask
+        out = self._run_map_query_head(self.goal_head, batch, ctx, tokens)
+        return goal_log_likelihood(goal, out), ok
 
     def observations(self, actions, action_valid, agent_type, prev_actions=None, prev_valid=None):
         """Normalised observation-space actions [B,N,T,4] and validity: the displacement actions as they are, or
@@ -998,10 +1067,13 @@ class Niva(nn.Module):
              target_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Variational-EM objective (spec section 6) per valid agent-step: ``(NLL + KL_z + KL_b) / #steps``.
 
-        E-step (no grad, dropout off): q(z) from the open-loop marginal likelihood, k* = argmax; q(b) by the
-        recognition layer, ``b = m + sqrt(v) * eps`` (``sample_style=False`` uses the mean). Logs (floats, detached):
+        E-step (no grad, dropout off): q(z) from the open-loop marginal likelihood (with the goal lever, plus the
+        weighted goal density), k* = argmax; q(b) by the recognition layer, ``b = m + sqrt(v) * eps``
+        (``sample_style=False`` uses the mean). With ``estep_goal_weight`` w > 0 the loss adds
+        ``w * -log N(goal; m_k*, v_k*)`` per agent with a goal (the goal head's M-step). Logs (floats, detached):
         ``nll`` (closed-loop, nats per agent-step, physical units), ``nll_open``, ``kl_z`` and ``kl_b`` (per agent),
-        ``loss``, ``steps`` and ``agents`` (counts), ``nll_future`` (steps after the current index).
+        ``loss``, ``steps`` and ``agents`` (counts), ``nll_future`` (steps after the current index); with the goal
+        lever ``goal_nll`` (per agent with a goal, scaled goal units) and ``goal_agents``.
         """
         n_map = self.cfg.n_map if n_map is None else n_map
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
@@ -1013,7 +1085,10 @@ class Niva(nn.Module):
             rec, rec_valid = recovery_actions(batch.pose, batch.valid, target_pose, target_valid)
             target, tv = self._targets(rec, rec_valid, batch.agent_type, actions, action_valid)
         log_prior = self.intention_log_prior(batch, ctx, tokens)  # [B,N,K]
-        q_z = self.estep_intention(batch, tokens, target, tv, log_prior)
+        goal_ll = None
+        if self.goal_head is not None:  # the goal of the log (fine-tuning) or of the batch itself
+            goal_ll = self.goal_log_likelihood(batch, ctx, tokens, target_pose, target_valid)
+        q_z = self.estep_intention(batch, tokens, target, tv, log_prior, goal_ll)
         k_star = q_z.argmax(dim=-1)
         # q(b), reparameterised
         m, lv = self.infer_style(batch, tokens)
@@ -1034,6 +1109,11 @@ class Niva(nn.Module):
             self.intention_usage += torch.bincount(k_star[agents.bool()], minlength=self.cfg.num_intentions).to(
                 self.intention_usage)
         loss = (nll_sum + kl_z + kl_b_cost) / n_steps
+        goal_nll = None
+        if goal_ll is not None:  # the M-step of the goal head: the assigned intention's goal density
+            g_ll, has_goal = goal_ll
+            goal_nll = -(g_ll.gather(-1, k_star[..., None])[..., 0] * has_goal.float()).sum()
+            loss = loss + self.cfg.estep_goal_weight * goal_nll / n_steps
         lp_open = None
         if self.cfg.open_loop_nll_weight > 0:
             lp_open = self.emission.log_prob(target, pred.mu_hat, pred.var_hat)
@@ -1055,6 +1135,9 @@ class Niva(nn.Module):
                 "future_steps": fut.sum(),
                 "agents": agents.sum(),
             }
+            if goal_nll is not None:
+                logs["goal_nll"] = goal_nll / goal_ll[1].float().sum().clamp(min=1.0)
+                logs["goal_agents"] = goal_ll[1].float().sum()
         return loss, {k: v.detach().float() for k, v in logs.items()}
 
     def forward(self, batch: NivaBatch, **kwargs) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

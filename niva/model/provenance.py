@@ -48,7 +48,7 @@ def _sha(obj: Any) -> str:
 
 def config_fingerprint(cfg: NivaConfig) -> str:
     """A hash of every field that shapes the trained model (run-time knobs left out)."""
-    return _sha({k: v for k, v in cfg.to_dict().items() if k not in RUN_ONLY_FIELDS})
+    return _sha({k: v for k, v in cfg.hashed_fields().items() if k not in RUN_ONLY_FIELDS})
 
 
 def data_fingerprint(data_dir: str | os.PathLike) -> dict[str, Any]:

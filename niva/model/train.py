@@ -15,6 +15,7 @@ written atomically (temp file + rename) by rank 0 only.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -163,11 +164,13 @@ def training_loss(model: torch.nn.Module, batch: NivaBatch, **kwargs) -> tuple[t
 def evaluate(model: Niva, loader: Iterable[NivaBatch], device: torch.device, amp: bool = False) -> dict[str, float]:
     """Validation figures, weighted by counts over the whole loader: ``nll`` / ``nll_future`` (closed loop,
     teacher forced, z from the E-step, b = mean of q(b); nats per agent-step, actions in m / rad),
-    ``nll_open`` (open-loop prior), ``kl_z`` / ``kl_b`` per agent and ``elbo_per_step`` (NLL + KL per step)."""
+    ``nll_open`` (open-loop prior), ``kl_z`` / ``kl_b`` per agent and ``elbo_per_step`` (NLL + KL per step); with
+    the goal lever also ``goal_nll`` (per agent with a goal, scaled goal units)."""
     was = model.training
     model.eval()
     sums = {k: 0.0 for k in ("nll", "nll_open", "nll_future", "kl_z", "kl_b")}
     steps = fut = agents = 0.0
+    goal_sum = goal_agents = 0.0
     scenes = 0
     try:
         for batch in loader:
@@ -181,6 +184,9 @@ def evaluate(model: Niva, loader: Iterable[NivaBatch], device: torch.device, amp
             sums["kl_z"] += float(logs["kl_z"]) * a
             sums["kl_b"] += float(logs["kl_b"]) * a
             steps, fut, agents = steps + s, fut + f, agents + a
+            if "goal_nll" in logs:
+                goal_sum += float(logs["goal_nll"]) * float(logs["goal_agents"])
+                goal_agents += float(logs["goal_agents"])
             scenes += batch.num_scenes
     finally:
         model.train(was)
@@ -193,6 +199,8 @@ def evaluate(model: Niva, loader: Iterable[NivaBatch], device: torch.device, amp
         "scenarios": float(scenes),
     }
     out["elbo_per_step"] = out["nll"] + (sums["kl_z"] + sums["kl_b"]) / max(steps, 1.0)
+    if goal_agents > 0:
+        out["goal_nll"] = goal_sum / goal_agents
     return out
 
 
@@ -366,6 +374,20 @@ def _train_step(model: Niva, train_model: torch.nn.Module, batch: NivaBatch, opt
     return logs, grad_norm
 
 
+GOAL_ANCHOR_BATCHES = 8  # first training batches whose goals place the goal head's starting means
+
+
+def _anchor_goals(model: Niva, data: _Data, seed: int, dev: torch.device) -> None:
+    """The goal lever (``estep_goal_weight``): start the goal head's means at the k-means centres of the goals of
+    the first training batches (``Niva.anchor_goals``), once per run (the flag is saved: a resume skips it), and
+    before DistributedDataParallel broadcasts rank 0's weights to the others."""
+    if model.goal_head is None or bool(model.goal_anchored):
+        return
+    first = itertools.islice(data.epoch_loader(0, 0, seed, 0), GOAL_ANCHOR_BATCHES)
+    used = model.anchor_goals(batch.to(dev) for batch in first)
+    log.info("goal head: %d starting means from the goals of %d agents", model.cfg.num_intentions, used)
+
+
 def _restart_dead_intentions(model: Niva, cfg: NivaConfig, step: int) -> None:
     """``cfg.intention_reset_every``: restart the intentions no agent took lately (``Niva.reset_dead_intentions``).
     Every process counts its own batches, so the counts are summed first and all restart the same codes alike."""
@@ -493,6 +515,7 @@ def train(
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, data.pretrain_steps))
     run = _resume(ckpt_path, cfg, model, optimizer, scheduler, proc) if resume and ckpt_path.is_file() else _RunState()
     _end_pretraining_on_plateau(data, run, early_stop, cfg, optimizer, scheduler)  # as a resumed run's history says
+    _anchor_goals(model, data, seed, dev)
     train_model = model
     if proc.world > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(

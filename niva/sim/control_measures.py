@@ -132,10 +132,31 @@ def intention_measures(val: AgentTable, num_intentions: int, n_resamples: int = 
 # ================================================================================================ style
 
 
-def style_measures(val: AgentTable, fit: dict, n_resamples: int = 1000, seed: int = 0) -> dict:
+MIN_REFERENCE_AGENTS = 50  # training agents with a true style the supervised reference needs
+
+
+def supervised_style_prediction(train: AgentTable, val: AgentTable, seed: int = 0) -> np.ndarray | None:
+    """The true style of every validation agent as predicted by gradient-boosted trees (scikit-learn's
+    ``HistGradientBoostingRegressor``, 300 iterations, learning rate 0.05) fitted on the training agents'
+    ``log_summary`` -> true style; None with fewer than ``MIN_REFERENCE_AGENTS`` of them. Why: it says how much
+    of the style the logged trajectory reveals at all to a model told the answer on the training split - the
+    reference a learned ``q(b)`` is judged beside (not a model of NIVA's; it needs the truth)."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    known = np.isfinite(train.true_style)
+    if known.sum() < MIN_REFERENCE_AGENTS or not len(val):
+        return None
+    reg = HistGradientBoostingRegressor(max_iter=300, learning_rate=0.05, random_state=seed)
+    reg.fit(train.log_summary[known], train.true_style[known])
+    return reg.predict(val.log_summary)
+
+
+def style_measures(val: AgentTable, fit: dict, n_resamples: int = 1000, seed: int = 0,
+                   supervised: np.ndarray | None = None) -> dict:
     """Spearman of the true style against ``s = w . E q(b)`` (``w`` from the training split, see
     :func:`fit_controls`) over the validation agents with a known true style, for both directions; the
-    baseline: Spearman of the raw mean logged speed (all valid steps, history and future)."""
+    baseline: Spearman of the raw mean logged speed (all valid steps, history and future); with ``supervised``
+    (``supervised_style_prediction``, one value per row of ``val``) the reference ``reference_supervised``."""
     rows = np.flatnonzero(np.isfinite(val.true_style))
     sub = val.subset(rows)
     truth, groups, types = sub.true_style, sub.scenario_id, sub.agent_type
@@ -149,6 +170,11 @@ def style_measures(val: AgentTable, fit: dict, n_resamples: int = 1000, seed: in
         out[name] = None if w is None else _by_type(rho_of(sub.style_mean @ np.asarray(w)), types)
     out["baseline"] = _by_type(rho_of(sub.mean_speed), types)
     out["baseline"]["name"] = "raw mean logged speed (all valid steps)"
+    out["reference_supervised"] = None
+    if supervised is not None:
+        out["reference_supervised"] = _by_type(rho_of(np.asarray(supervised)[rows]), types)
+        out["reference_supervised"]["name"] = ("gradient-boosted trees on summaries of the logged trajectory, "
+                                               "fitted to the true style on the training split")
     return out
 
 

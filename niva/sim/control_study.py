@@ -60,6 +60,7 @@ class AgentTable:
     feasible: np.ndarray  # bool [n, len(MANOEUVRES)]
     true_style: np.ndarray  # float64 (NaN: unknown)
     true_intention: np.ndarray  # str ("" unknown)
+    log_summary: np.ndarray  # float64 [n, len(SUMMARY_FEATURES)]: the logged trajectory in a few numbers
 
     def __len__(self) -> int:
         return len(self.scenario_id)
@@ -91,7 +92,8 @@ class AgentTable:
         z = np.zeros(0)
         return cls(np.zeros(0, str), z.astype(np.int64), z.astype(np.int64), z.astype(np.int64),
                    np.zeros((0, style_dim), np.float32), np.zeros((0, k), np.float32), z, z, z,
-                   np.zeros((0, 2)), np.zeros(0, str), np.zeros((0, len(MANOEUVRES)), bool), z, np.zeros(0, str))
+                   np.zeros((0, 2)), np.zeros(0, str), np.zeros((0, len(MANOEUVRES)), bool), z, np.zeros(0, str),
+                   np.zeros((0, len(SUMMARY_FEATURES))))
 
 
 def load_truth(latents_file: str | Path | None) -> dict[tuple[str, int], tuple[float, str]]:
@@ -119,6 +121,37 @@ def _mean_speed(x, y, valid) -> float:
         return float("nan")
     d = np.hypot(np.diff(x[idx]), np.diff(y[idx]))[ok]
     return float(d.mean() / DT)
+
+
+# What the supervised style reference reads of a logged trajectory (``trajectory_summary``): speed, the extremes of
+# acceleration and braking, turning, standing, and the distance kept to the nearest other agent.
+SUMMARY_FEATURES = ("mean_speed", "p90_speed", "max_speed", "p95_accel", "p5_accel", "mean_abs_accel",
+                    "max_abs_yaw_rate", "stopped_fraction", "p10_nearest_m", "median_nearest_m")
+
+
+def trajectory_summary(arr: ScenarioArrays, track: int) -> list[float]:
+    """``SUMMARY_FEATURES`` of track ``track``'s whole logged trajectory (valid steps; derivatives from the logged
+    velocities and headings, so a gap in the track does not fake an acceleration)."""
+    tr = arr.tracks
+    v = tr.valid[track]
+    speed = np.hypot(tr.vx[track], tr.vy[track])[v]
+    steps = np.flatnonzero(v)
+    next_ok = np.diff(steps) == 1
+    accel = (np.diff(speed) / DT)[next_ok] if len(speed) > 1 else np.zeros(0)
+    yaw = (np.diff(np.unwrap(tr.heading[track][v])) / DT)[next_ok] if len(speed) > 1 else np.zeros(0)
+    others = np.ones(tr.num_tracks, bool)
+    others[track] = False
+    dist = np.hypot(tr.x[others][:, v] - tr.x[track, v], tr.y[others][:, v] - tr.y[track, v])
+    dist = np.where(tr.valid[others][:, v], dist, np.inf)
+    nearest = dist.min(0) if len(dist) else np.full(len(speed), np.inf)
+    nearest = np.where(np.isfinite(nearest), nearest, 100.0)  # nobody else: "far"
+
+    def pct(x, q):
+        return float(np.percentile(x, q)) if len(x) else 0.0
+
+    return [float(speed.mean()), pct(speed, 90), float(speed.max()), pct(accel, 95), pct(accel, 5),
+            float(np.abs(accel).mean()) if len(accel) else 0.0, float(np.abs(yaw).max()) if len(yaw) else 0.0,
+            float((speed < 0.5).mean()), pct(nearest, 10), pct(nearest, 50)]
 
 
 def study_rows(arr: ScenarioArrays, min_future_steps: int) -> np.ndarray:
@@ -192,6 +225,7 @@ def collect_agents(model, scenarios: Iterable[ScenarioArrays], *, truth: dict | 
                 cols["feasible"].append([m in feas for m in MANOEUVRES])
                 cols["true_style"].append(style)
                 cols["true_intention"].append(intention)
+                cols["log_summary"].append(trajectory_summary(arr, int(t)))
         if progress is not None:
             progress.update(len(chunk))
         chunk.clear()
@@ -215,6 +249,7 @@ def collect_agents(model, scenarios: Iterable[ScenarioArrays], *, truth: dict | 
         speed_now=np.asarray(cols["speed_now"], np.float64), end_local=np.asarray(cols["end_local"], np.float64),
         log_label=np.asarray(cols["log_label"], str), feasible=np.asarray(cols["feasible"], bool),
         true_style=np.asarray(cols["true_style"], np.float64), true_intention=np.asarray(cols["true_intention"], str),
+        log_summary=np.asarray(cols["log_summary"], np.float64),
     )
 
 

@@ -59,6 +59,70 @@ def test_small_statistics():
     assert ci == cluster_bootstrap(lambda idx: float(values[idx].mean()), groups, 200, seed=0)
 
 
+def _agent_table(style, summary):
+    """An :class:`AgentTable` of ``len(style)`` vehicles, one per scenario, with these true styles and summaries."""
+    import dataclasses
+
+    from niva.sim.control_study import AgentTable
+
+    n = len(style)
+    fill = {"scenario_id": np.array([f"s{i}" for i in range(n)]), "true_style": np.asarray(style, float),
+            "log_summary": np.asarray(summary, float), "agent_type": np.ones(n, np.int64),
+            "true_intention": np.full(n, "straight"), "log_label": np.full(n, "straight"),
+            "style_mean": np.zeros((n, 4), np.float32), "intention_probs": np.full((n, 3), 1 / 3, np.float32),
+            "end_local": np.zeros((n, 2)), "feasible": np.ones((n, 6), bool)}
+    return AgentTable(**{f.name: fill.get(f.name, np.zeros(n)) for f in dataclasses.fields(AgentTable)})
+
+
+def test_the_supervised_style_reference_reads_what_the_log_reveals():
+    from niva.sim.control_measures import MIN_REFERENCE_AGENTS, style_measures, supervised_style_prediction
+    from niva.sim.control_study import SUMMARY_FEATURES
+
+    rng = np.random.default_rng(0)
+
+    def tables(informative: bool):
+        out = []
+        for n in (600, 300):
+            style = rng.normal(size=n)
+            summary = rng.normal(size=(n, len(SUMMARY_FEATURES)))
+            if informative:  # the p95 acceleration carries the style (as the synthetic world's max_accel does)
+                summary[:, SUMMARY_FEATURES.index("p95_accel")] = np.exp(0.25 * style) + 0.02 * rng.normal(size=n)
+            out.append(_agent_table(style, summary))
+        return out
+
+    fit = {"direction_true_style": None, "direction_speed": None}
+    for informative, lo, hi in ((True, 0.9, 1.0), (False, -0.2, 0.2)):
+        train, val = tables(informative)
+        pred = supervised_style_prediction(train, val)
+        ref = style_measures(val, fit, 100, 0, pred)["reference_supervised"]
+        assert lo <= ref["value"] <= hi, (informative, ref["value"])
+        assert ref["n"] == len(val)
+    few = train.subset(np.arange(MIN_REFERENCE_AGENTS - 1))
+    assert supervised_style_prediction(few, val) is None  # too few training agents with a true style: no reference
+
+
+def test_the_trajectory_summary_of_a_hand_made_drive():
+    from types import SimpleNamespace
+
+    from niva.sim.control_study import SUMMARY_FEATURES, trajectory_summary
+
+    T = 41
+    t = np.arange(T) * 0.1
+    speed = 2.0 * t  # 2 m/s^2 from standstill, heading east
+    x = np.stack([t * t, t * t + 1.0])  # a second agent 1 m ahead and 1 m to the left, the same motion
+    y = np.stack([np.zeros(T), np.ones(T)])
+    tracks = SimpleNamespace(valid=np.ones((2, T), bool), vx=np.stack([speed, speed]), vy=np.zeros((2, T)),
+                             heading=np.zeros((2, T)), x=x, y=y, num_tracks=2)
+    got = dict(zip(SUMMARY_FEATURES, trajectory_summary(SimpleNamespace(tracks=tracks), 0)))
+    assert got["p95_accel"] == pytest.approx(2.0) and got["p5_accel"] == pytest.approx(2.0)
+    assert got["mean_abs_accel"] == pytest.approx(2.0) and got["max_abs_yaw_rate"] == 0.0
+    assert got["mean_speed"] == pytest.approx(4.0) and got["max_speed"] == pytest.approx(8.0)
+    assert got["stopped_fraction"] == pytest.approx(3 / T)  # 0, 0.2 and 0.4 m/s are below 0.5
+    assert got["median_nearest_m"] == pytest.approx(math.sqrt(2.0))
+    alone = SimpleNamespace(tracks=SimpleNamespace(**{**vars(tracks), "valid": np.array([[True] * T, [False] * T])}))
+    assert dict(zip(SUMMARY_FEATURES, trajectory_summary(alone, 0)))["p10_nearest_m"] == 100.0  # nobody near
+
+
 # ================================================================================================ lane graph
 
 

@@ -1,0 +1,77 @@
+"""The end-point goal the intention E-step can score [choice beyond the paper; ``NivaConfig.estep_goal_weight``].
+
+Why: the paper's E-step scores each intention by the teacher-forced likelihood of the logged future. There the
+history already predicts every next step, so the intention barely changes the likelihood and the assignment
+follows small differences, not manoeuvres (the controllability study: 92 % of the agents in one code, NMI 0.075
+against the true intention). Where an agent *ends up* does depend on the manoeuvre, so the goal lever adds, per
+intention ``k``, the log-density of the agent's logged end pose under a Gaussian ``N(m_k, diag v_k)`` that a head
+predicts from the agent's history and map (``Niva.goal_head``): a mixture-density "where does it go" model whose
+components are the intentions. The E-step then sorts agents by destination, and the decoder, conditioned on that
+``z``, learns to drive to it.
+
+- :func:`goal_target`: the goal of every agent: its pose at the window's last step in the frame of its pose at
+  the summary step, scaled by :data:`GOAL_SCALE` (along, across, heading change), with its validity.
+- :func:`goal_log_likelihood`: ``log N(goal; m_k, diag v_k)`` [B,N,K] from the head's output.
+- :func:`kmeans_anchors`: K distinct starting means from one batch of goals (farthest-point seeding + a few Lloyd
+  steps), so the K components start apart instead of tied (a tie gives every agent to one code).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from niva.model.actions import wrap_angle
+
+GOAL_DIM = 3  # (along, across, heading change)
+GOAL_SCALE = (20.0, 5.0, 0.5)  # m, m, rad: what one unit of the goal space is
+GOAL_LOG_VAR = (-8.0, 4.0)  # clamp of the goal components' log-variances (scaled units)
+
+
+def goal_target(pose: torch.Tensor, valid: torch.Tensor, index: torch.Tensor,
+                current_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(goal [B,N,3], ok [B,N])``: each agent's pose at the last step ``T - 1`` relative to its pose at ``index``
+    [B,N] (rotated into that heading), divided by :data:`GOAL_SCALE`. ``ok``: valid at both steps, with the last
+    step after the scene's ``current_index`` [B] (a goal is a future: a scene without one has none)."""
+    B, N, T, _ = pose.shape
+    start = pose.gather(2, index[..., None, None].expand(B, N, 1, pose.shape[-1]))[:, :, 0]
+    end = pose[:, :, -1]
+    dx, dy = end[..., 0] - start[..., 0], end[..., 1] - start[..., 1]
+    c, s = torch.cos(start[..., 3]), torch.sin(start[..., 3])
+    goal = torch.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(end[..., 3] - start[..., 3])], dim=-1)
+    goal = goal / goal.new_tensor(GOAL_SCALE)
+    ok = valid[:, :, -1] & valid.gather(2, index[..., None])[..., 0] & (current_index < T - 1)[:, None]
+    return torch.where(ok[..., None], goal, torch.zeros_like(goal)), ok
+
+
+def goal_log_likelihood(goal: torch.Tensor, head_out: torch.Tensor) -> torch.Tensor:
+    """``log N(goal; m_k, diag exp(lv_k))`` [B,N,K]; ``head_out`` [B,N,K * 2 * GOAL_DIM] holds per intention the
+    mean then the log-variance (clamped to :data:`GOAL_LOG_VAR`)."""
+    B, N = goal.shape[:2]
+    mean, log_var = head_out.float().reshape(B, N, -1, 2, GOAL_DIM).unbind(dim=3)
+    log_var = log_var.clamp(*GOAL_LOG_VAR)
+    err = goal.float()[:, :, None] - mean
+    return -0.5 * ((err * err) * (-log_var).exp() + log_var + math.log(2 * math.pi)).sum(-1)
+
+
+def kmeans_anchors(goals: torch.Tensor, k: int, iters: int = 10) -> torch.Tensor:
+    """``[k, GOAL_DIM]`` means of ``goals`` [n, GOAL_DIM] (n >= 1): farthest-point seeding from the point nearest
+    the overall mean, then ``iters`` Lloyd steps (an empty cluster keeps its seed). Deterministic. Fewer distinct
+    goals than ``k`` repeat the last seed."""
+    goals = goals.float()
+    first = (goals - goals.mean(0)).norm(dim=1).argmin()
+    seeds = [goals[first]]
+    dist = (goals - seeds[0]).norm(dim=1)
+    for _ in range(1, k):
+        nxt = int(dist.argmax())
+        seeds.append(goals[nxt])
+        dist = torch.minimum(dist, (goals - goals[nxt]).norm(dim=1))
+    centres = torch.stack(seeds)
+    for _ in range(iters):
+        label = torch.cdist(goals, centres).argmin(dim=1)
+        for j in range(k):
+            members = goals[label == j]
+            if len(members):
+                centres[j] = members.mean(0)
+    return centres

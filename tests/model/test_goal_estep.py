@@ -1,0 +1,134 @@
+"""The goal lever (``estep_goal_weight``, ``niva.model.goals``): the goal encoding, its density, the anchors, an
+E-step that follows the goal, a goal head the loss trains and a training run that anchors once; off, the paper's
+model draws exactly as before and hashes as before."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+from model_fixtures import batch_of, scenes, tiny_config
+
+from niva.model.config import NivaConfig
+from niva.model.goals import GOAL_DIM, GOAL_SCALE, goal_log_likelihood, goal_target, kmeans_anchors
+from niva.model.niva import Niva
+from niva.model.provenance import config_fingerprint
+
+
+def _poses(end_xy, end_heading, start_heading=math.pi / 2, steps=20):
+    """[1, 1, T, 4]: an agent at (1, 2) heading ``start_heading`` from step 0 to 10, then straight to ``end_xy``."""
+    pose = torch.zeros(1, 1, steps, 4)
+    pose[..., 0], pose[..., 1], pose[..., 3] = 1.0, 2.0, start_heading
+    pose[0, 0, -1] = torch.tensor([end_xy[0], end_xy[1], 0.0, end_heading])
+    return pose
+
+
+def test_goal_is_the_end_pose_in_the_agent_frame_at_now():
+    # heading north from (1, 2): 30 m north and 4 m west is 30 m along and 4 m to the left, turned by +0.5 rad
+    pose = _poses((-3.0, 32.0), math.pi / 2 + 0.5)
+    valid = torch.ones(1, 1, 20, dtype=torch.bool)
+    goal, ok = goal_target(pose, valid, torch.tensor([[10]]), torch.tensor([10]))
+    want = torch.tensor([30.0 / GOAL_SCALE[0], 4.0 / GOAL_SCALE[1], 0.5 / GOAL_SCALE[2]])
+    torch.testing.assert_close(goal[0, 0], want, atol=1e-5, rtol=0)
+    assert bool(ok.all())
+    # the heading change wraps: a turn of -0.2 rad across the +-pi seam is -0.2, not 2 pi - 0.2
+    across = _poses((1.0, 2.0), -math.pi + 0.1, start_heading=math.pi - 0.1)
+    g, _ = goal_target(across, valid, torch.tensor([[10]]), torch.tensor([10]))
+    torch.testing.assert_close(g[0, 0, 2] * GOAL_SCALE[2], torch.tensor(0.2), atol=1e-5, rtol=0)
+    # no goal: gone at the last step, not seen at "now", or a scene with no future
+    for bad_valid, now in ((valid.clone().index_fill_(2, torch.tensor([19]), False), 10),
+                           (valid.clone().index_fill_(2, torch.tensor([10]), False), 10), (valid, 19)):
+        g, ok = goal_target(pose, bad_valid, torch.tensor([[10]]), torch.tensor([now]))
+        assert not bool(ok.any()) and bool((g == 0).all())
+
+
+def test_goal_density_is_the_diagonal_gaussian():
+    torch.manual_seed(0)
+    goal = torch.randn(2, 3, GOAL_DIM)
+    out = torch.randn(2, 3, 4 * 2 * GOAL_DIM)
+    ll = goal_log_likelihood(goal, out)
+    mean, log_var = out.reshape(2, 3, 4, 2, GOAL_DIM).unbind(3)
+    want = torch.distributions.Normal(mean, (0.5 * log_var).exp()).log_prob(goal[:, :, None]).sum(-1)
+    torch.testing.assert_close(ll, want)
+
+
+def test_kmeans_anchors_find_separated_clusters():
+    gen = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, -3.0, 2.0]])
+    goals = torch.cat([c + 0.05 * torch.randn(30, 3, generator=gen) for c in centres])
+    anchors = kmeans_anchors(goals, 3)
+    nearest = torch.cdist(centres, anchors).min(dim=1).values
+    assert bool((nearest < 0.05).all())  # one anchor on every cluster
+    assert torch.equal(anchors, kmeans_anchors(goals, 3))  # deterministic
+    assert kmeans_anchors(goals[:1], 3).shape == (3, 3)  # fewer goals than anchors: still K rows
+
+
+def _goal_model(**changes) -> Niva:
+    torch.manual_seed(0)
+    return Niva(tiny_config(**{"estep_goal_weight": 1.0, "num_intentions": 3, **changes}))
+
+
+def test_the_estep_follows_the_goal_and_the_loss_trains_the_head():
+    model = _goal_model(estep_goal_weight=1e4)  # so large that the goal alone decides
+    batch = batch_of(scenes(), model.cfg)
+    assert model.anchor_goals([batch]) > 0 and bool(model.goal_anchored)
+    _, has_goal = model.goal_log_likelihood(batch)
+    goal, _ = goal_target(batch.pose, batch.valid, model._prior_index(batch), batch.current_index)
+    K = model.cfg.num_intentions
+    with torch.no_grad():  # every agent gets the same K unit Gaussians around three distinct points
+        fc2 = model.goal_head.mlp.fc2
+        fc2.weight.zero_()
+        anchors = torch.stack([goal[has_goal][0], goal[has_goal][0] + 5.0, goal[has_goal][0] - 5.0])
+        fc2.bias.view(K, 2, GOAL_DIM)[:, 0] = anchors
+        fc2.bias.view(K, 2, GOAL_DIM)[:, 1] = 0.0
+    q = model.infer_intention(batch)
+    nearest = torch.cdist(goal[has_goal], anchors).argmin(-1)
+    assert torch.equal(q[has_goal].argmax(-1), nearest)
+    # the M-step: a gradient into the goal head from the assigned intention's goal
+    model.train()
+    loss, logs = model.loss(batch)
+    loss.backward()
+    assert float(model.goal_head.mlp.fc2.bias.grad.abs().sum()) > 0
+    assert float(logs["goal_agents"]) == float(has_goal.sum()) and math.isfinite(float(logs["goal_nll"]))
+
+
+def test_restarted_intentions_copy_the_goal_component_a_little_off():
+    model = _goal_model(intention_reset_every=10)
+    model.intention_usage.copy_(torch.tensor([0.0, 95.0, 5.0]))
+    fc2, width = model.goal_head.mlp.fc2, 2 * GOAL_DIM
+    assert model.reset_dead_intentions(torch.Generator().manual_seed(0)) == [0, 2]
+    for k in (0, 2):
+        assert torch.equal(fc2.weight[k * width:(k + 1) * width], fc2.weight[width:2 * width])
+        off = (fc2.bias[k * width:k * width + GOAL_DIM] - fc2.bias[width:width + GOAL_DIM]).detach()
+        assert 0 < float(off.abs().max()) < 1.0
+        assert torch.equal(fc2.bias[k * width + GOAL_DIM:(k + 1) * width], fc2.bias[width + GOAL_DIM:2 * width])
+
+
+def test_training_anchors_once_and_a_resume_keeps_the_anchors(tmp_path):
+    from niva.model.train import train
+
+    cfg = tiny_config(estep_goal_weight=1.0, max_steps=3, checkpoint_every=3, eval_every=1000)
+    train(cfg, train_cache=scenes() * 2, out_dir=tmp_path, progress=False, tensorboard=False)
+    state = torch.load(tmp_path / "last.pt", weights_only=False)["model"]
+    assert bool(state["goal_anchored"])
+    more = train(cfg.replace(max_steps=4), train_cache=scenes() * 2, out_dir=tmp_path, progress=False,
+                 tensorboard=False, resume=True)
+    assert more.steps == 4
+    assert bool(torch.load(tmp_path / "last.pt", weights_only=False)["model"]["goal_anchored"])
+
+
+def test_off_the_paper_model_draws_and_hashes_as_before():
+    torch.manual_seed(0)
+    paper = Niva(tiny_config())
+    assert paper.goal_head is None and "goal_anchored" not in paper.state_dict()
+    goal = _goal_model(num_intentions=tiny_config().num_intentions)
+    mine = dict(goal.named_parameters())
+    for name, p in paper.named_parameters():  # the goal head is built last: every other parameter draws the same
+        assert torch.equal(p, mine[name]), name
+    cfg = NivaConfig.profile("cpu")
+    assert "estep_goal_weight" not in cfg.hashed_fields()
+    assert cfg.hashed_fields() == {k: v for k, v in cfg.to_dict().items() if k != "estep_goal_weight"}
+    on = dataclasses.replace(cfg, estep_goal_weight=2.0)
+    assert on.hashed_fields()["estep_goal_weight"] == 2.0
+    assert config_fingerprint(on) != config_fingerprint(cfg)
