@@ -25,6 +25,7 @@ D = ``cfg.d_model`` (also the latent width S), O = 4 (action dim), K intentions,
     model.infer_intention(batch) -> probs [B,N,K]                    # the E-step q(z) (open-loop marginal lik.,
                                                                      # estep_intention: also the loss's)
     model.intention_prior() -> log pi [K];  model.loss(batch) -> (loss, logs)   # training objective (section 6)
+    model.goal_log_likelihood(batch) -> (ll [B,N,K], has_goal [B,N])  # the goal lever (estep_goal_weight > 0)
 
 ``step`` takes the *world* pose (x, y, z, heading, translated by ``batch.origin``) of every agent at the new step
 and derives the action and the agent-token features itself (``niva.data.features.agent_token_features``), so
