@@ -11,6 +11,9 @@ takes every agent's latents from its logged future. Constant velocity and log re
 (``--no-baselines`` leaves them out). Every row: the WOSAC 2024 buckets from the fast engine (held to the official
 one), the rates, and from ``niva.wosac.diagnose`` the stationary-agent drift and the share of looping rollouts.
 Resumable: rollouts and scores already in OUT are reused. Writes ``OUT/levers.json`` and ``OUT/levers.md``.
+``--reference NAME``: every other row also gets its paired difference to that row in realism and minADE (the mean
+over the scenarios both scored, with a 95 % scenario-bootstrap interval, ``niva.wosac.control_metrics``), and
+the share of scenarios where it scores the higher realism.
 """
 
 from __future__ import annotations
@@ -72,6 +75,44 @@ def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) ->
     return row
 
 
+PAIRED = (("realism_meta_metric", "metametric"), ("min_ade", "min_average_displacement_error"))
+
+
+def scenario_rows(out: Path, name: str) -> list[dict]:
+    """The per-scenario fast-engine records of variant ``name`` (its ``scoring/fast-2024.jsonl``)."""
+    from niva.wosac.scoring import ScoreStore
+
+    return list(ScoreStore(out / name / "scoring" / "fast-2024.jsonl").records.values())
+
+
+def add_paired(rows: list[dict], out: Path, reference: str) -> None:
+    """``paired_vs_reference`` on every row but the reference: per metric ``{value, ci95, n}`` of row - reference,
+    and ``realism_better_share``."""
+    from niva.wosac.control_metrics import paired_difference
+
+    names = [r["variant"] for r in rows]
+    if reference not in names:
+        raise SystemExit(f"--reference {reference!r}: no such variant (have {', '.join(names)})")
+    ref = scenario_rows(out, reference)
+    by_id = {r["scenario_id"]: r for r in ref}
+    for r in rows:
+        if r["variant"] == reference:
+            continue
+        mine = scenario_rows(out, r["variant"])
+        paired = {key: paired_difference(mine, ref, field) for key, field in PAIRED}
+        both = [m for m in mine if m["scenario_id"] in by_id]
+        paired["realism_better_share"] = (sum(m["metametric"] > by_id[m["scenario_id"]]["metametric"] for m in both)
+                                          / len(both)) if both else None
+        r["paired_vs_reference"] = {"reference": reference, **paired}
+
+
+def _signed(e: dict | None, digits: int) -> str:
+    if not e or e.get("value") is None:
+        return "-"
+    lo, hi = e["ci95"]
+    return f"{e['value']:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| variant | " + " | ".join(SHORT) + " | stationary drift m | loops |",
              "|---|" + "---|" * (len(SHORT) + 2)]
@@ -80,6 +121,15 @@ def markdown(rows: list[dict]) -> str:
         cells = [f"{r[k]:.4f}" if k != "min_ade" else f"{r[k]:.2f}" for k in KEYS]
         lines.append(f"| {r['variant']} | " + " | ".join(cells) +
                      f" | {'-' if drift is None else f'{drift:.2f}'} | {r['loop_fraction']:.3f} |")
+    paired = [r for r in rows if "paired_vs_reference" in r]
+    if paired:
+        lines += ["", f"| variant | realism - {paired[0]['paired_vs_reference']['reference']} [95% CI] | "
+                      "minADE - reference [95% CI] | scenarios with the higher realism |", "|---|---|---|---|"]
+        for r in paired:
+            p = r["paired_vs_reference"]
+            share = p["realism_better_share"]
+            lines.append(f"| {r['variant']} | {_signed(p['realism_meta_metric'], 4)} | {_signed(p['min_ade'], 2)} | "
+                         f"{'-' if share is None else f'{share:.0%}'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -91,6 +141,7 @@ def main() -> int:
     ap.add_argument("--rollouts", type=int, default=32)
     ap.add_argument("--max-scenarios", type=int, default=None)
     ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument("--reference", default=None, help="variant the others get paired differences to")
     args = ap.parse_args()
     import torch
 
@@ -106,6 +157,8 @@ def main() -> int:
         gap = base["log-replay"] - base["constant-velocity"]
         for r in rows:
             r["gap_closed"] = (r["realism_meta_metric"] - base["constant-velocity"]) / gap if gap else None
+    if args.reference:
+        add_paired(rows, args.out, args.reference)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "levers.json", json.dumps({"rows": rows, "data": args.data,
                                                             "rollouts": args.rollouts,
