@@ -41,9 +41,9 @@ MIN_FUTURE = 40
 def agents(data: str, split: str, limit: int) -> dict[str, np.ndarray]:
     """Per studied agent: the end point in its frame at "now", heading change, constant-velocity reach, the
     lane-graph label, the log summary and the truth."""
-    from niva.data.lane_graph import LaneGraph, end_speed
+    from niva.data.lane_graph import LaneGraph
     from niva.jobs.control_study import _iter_split
-    from niva.sim.control_study import load_truth, study_rows, trajectory_summary
+    from niva.sim.control_study import load_truth, logged_future, study_rows, trajectory_summary
 
     truth = load_truth(Path(data) / "latents" / f"{split}.parquet")
     rows: dict[str, list] = {k: [] for k in ("lon", "lat", "dyaw", "cv", "label", "summary", "style", "intention")}
@@ -54,19 +54,12 @@ def agents(data: str, split: str, limit: int) -> dict[str, np.ndarray]:
             key = (arr.scenario_id, int(tr.object_id[t]))
             if key not in truth:
                 continue
-            v = tr.valid[t]
-            e = int((np.flatnonzero(v[now + 1:]) + now + 1)[-1])
-            x0, y0, h0 = float(tr.x[t, now]), float(tr.y[t, now]), float(tr.heading[t, now])
-            dx, dy = float(tr.x[t, e]) - x0, float(tr.y[t, e]) - y0
-            c, s = np.cos(h0), np.sin(h0)
-            others = [o for o in range(tr.num_tracks) if o != t and tr.valid[o, e]]
-            rows["label"].append(graph.classify((x0, y0, h0), (tr.x[t, e], tr.y[t, e], tr.heading[t, e]),
-                                                end_speed(np.stack([tr.x[t], tr.y[t]], -1), v),
-                                                np.stack([tr.x[others, e], tr.y[others, e]], -1)))
-            rows["lon"].append(c * dx + s * dy)
-            rows["lat"].append(-s * dx + c * dy)
-            rows["dyaw"].append((float(tr.heading[t, e]) - h0 + np.pi) % (2 * np.pi) - np.pi)
-            rows["cv"].append(float(np.hypot(tr.vx[t, now], tr.vy[t, now])) * (e - now) * 0.1)
+            fut = logged_future(arr, graph, int(t))
+            rows["label"].append(fut.label)
+            rows["lon"].append(fut.end_local[0])
+            rows["lat"].append(fut.end_local[1])
+            rows["dyaw"].append(fut.heading_change)
+            rows["cv"].append(float(np.hypot(tr.vx[t, now], tr.vy[t, now])) * (fut.end_step - now) * 0.1)
             rows["summary"].append(trajectory_summary(arr, int(t)))
             rows["style"].append(truth[key][0])
             rows["intention"].append(truth[key][1])

@@ -154,6 +154,34 @@ def trajectory_summary(arr: ScenarioArrays, track: int) -> list[float]:
             float((speed < 0.5).mean()), pct(nearest, 10), pct(nearest, 50)]
 
 
+@dataclasses.dataclass(frozen=True)
+class LoggedFuture:
+    """Where a track's logged future ends, seen from its pose at the current step (``logged_future``)."""
+
+    end_step: int  # the last valid future step
+    end_local: tuple[float, float]  # (along, across) m of the end position in the agent's frame at "now"
+    heading_change: float  # rad, wrapped to [-pi, pi)
+    label: str  # the lane-graph classifier on the logged future
+
+
+def logged_future(arr: ScenarioArrays, graph: LaneGraph, track: int) -> LoggedFuture:
+    """The :class:`LoggedFuture` of ``track`` (valid now, with at least one valid future step): its end point in
+    its frame at the current step and the lane-graph label of how it got there (the other agents valid at the end
+    step count as a queue ahead)."""
+    tr, now = arr.tracks, arr.current_time_index
+    v = tr.valid[track]
+    e = int((np.flatnonzero(v[now + 1:]) + now + 1)[-1])
+    x0, y0, h0 = float(tr.x[track, now]), float(tr.y[track, now]), float(tr.heading[track, now])
+    dx, dy = float(tr.x[track, e]) - x0, float(tr.y[track, e]) - y0
+    c, s = np.cos(h0), np.sin(h0)
+    others = [o for o in range(tr.num_tracks) if o != track and tr.valid[o, e]]
+    label = graph.classify((x0, y0, h0), (tr.x[track, e], tr.y[track, e], tr.heading[track, e]),
+                           end_speed(np.stack([tr.x[track], tr.y[track]], -1), v),
+                           np.stack([tr.x[others, e], tr.y[others, e]], -1))
+    turn = (float(tr.heading[track, e]) - h0 + np.pi) % (2 * np.pi) - np.pi
+    return LoggedFuture(e, (c * dx + s * dy, -s * dx + c * dy), turn, label)
+
+
 def study_rows(arr: ScenarioArrays, min_future_steps: int) -> np.ndarray:
     """Track indices of the studied agents of a scenario: vehicles and cyclists valid at the current step with at
     least ``min_future_steps`` valid logged future steps."""
@@ -196,15 +224,8 @@ def collect_agents(model, scenarios: Iterable[ScenarioArrays], *, truth: dict | 
                 if j is None:
                     continue
                 v = tr.valid[t]
-                fut = np.flatnonzero(v[now + 1:]) + now + 1
-                e = int(fut[-1])
+                fut = logged_future(arr, graph, int(t))
                 x0, y0, h0 = float(tr.x[t, now]), float(tr.y[t, now]), float(tr.heading[t, now])
-                dx, dy = float(tr.x[t, e]) - x0, float(tr.y[t, e]) - y0
-                c, s = np.cos(h0), np.sin(h0)
-                others = [o for o in range(tr.num_tracks) if o != t and tr.valid[o, e]]
-                label = graph.classify((x0, y0, h0), (tr.x[t, e], tr.y[t, e], tr.heading[t, e]),
-                                       end_speed(np.stack([tr.x[t], tr.y[t]], -1), v),
-                                       np.stack([tr.x[others, e], tr.y[others, e]], -1))
                 speed_now = float(np.hypot(tr.vx[t, now], tr.vy[t, now]))
                 feas = graph.feasible((x0, y0, h0), speed_now, HORIZON)
                 key = (arr.scenario_id, int(tr.object_id[t]))
@@ -220,8 +241,8 @@ def collect_agents(model, scenarios: Iterable[ScenarioArrays], *, truth: dict | 
                 fv[:now] = False
                 cols["future_speed"].append(_mean_speed(tr.x[t], tr.y[t], fv))
                 cols["speed_now"].append(speed_now)
-                cols["end_local"].append((c * dx + s * dy, -s * dx + c * dy))
-                cols["log_label"].append(label)
+                cols["end_local"].append(fut.end_local)
+                cols["log_label"].append(fut.label)
                 cols["feasible"].append([m in feas for m in MANOEUVRES])
                 cols["true_style"].append(style)
                 cols["true_intention"].append(intention)
