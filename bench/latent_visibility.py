@@ -82,10 +82,7 @@ def estep_margins(checkpoint: str, data: str, scenes: int) -> dict[str, list[flo
     with torch.no_grad():
         for i in range(0, len(arrays), 4):
             batch = collate([scene_features(a, model.cfg) for a in arrays[i:i + 4]])
-            tokens, actions, action_valid = model._batch_tokens(batch)
-            target, target_valid = model._targets(actions, action_valid, batch.agent_type)
-            ll = model._open_loop_loglik(batch, tokens, target, target_valid)
-            seen = batch.agent_mask & target_valid.any(-1)
+            ll, seen = model.intention_log_likelihood(batch)
             top = ll.topk(2, dim=-1).values
             second.append((top[..., 0] - top[..., 1])[seen])
             worst.append((ll.max(-1).values - ll.min(-1).values)[seen])

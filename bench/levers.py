@@ -47,7 +47,9 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, kwargs
 
 
-def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) -> dict:
+def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) -> tuple[dict, list[dict]]:
+    """One variant rolled out and scored: its row, and the per-scenario records of this run's scenarios (what the
+    paired differences of ``--reference`` are computed from)."""
     from niva.jobs.evaluate import evaluate
     from niva.jobs.rollout_writer import run_rollouts
     from niva.wosac.diagnose import diagnose_run
@@ -58,7 +60,7 @@ def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) ->
     run_rollouts(policy, data, target, num_rollouts=args.rollouts, max_scenarios=args.max_scenarios,
                  batch_size=8, policy_kwargs=kwargs, progress=False)
     roll_s = time.perf_counter() - t0
-    doc, _ = evaluate(rollouts_dir(target), data, target, name, engine="fast", max_scenarios=args.max_scenarios,
+    doc, result = evaluate(rollouts_dir(target), data, target, name, engine="fast", max_scenarios=args.max_scenarios,
                       bootstrap=200, progress=False)
     diag = diagnose_run(data, rollouts_dir(target), args.max_scenarios)["by_type"]
     row = {"variant": name, "policy": policy, **{k: v for k, v in kwargs.items()},
@@ -72,33 +74,26 @@ def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) ->
     print(f"{name:28s} realism {row['realism_meta_metric']:.4f}  minADE {row['min_ade']:.2f}  "
           f"coll {row['simulated_collision_rate']:.3f}  offroad {row['simulated_offroad_rate']:.3f}  "
           f"drift {row['stationary_drift_m']['all']}  loops {row['loop_fraction']:.3f}", flush=True)
-    return row
+    return row, result.records
 
 
 PAIRED = (("realism_meta_metric", "metametric"), ("min_ade", "min_average_displacement_error"))
 
 
-def scenario_rows(out: Path, name: str) -> list[dict]:
-    """The per-scenario fast-engine records of variant ``name`` (its ``scoring/fast-2024.jsonl``)."""
-    from niva.wosac.scoring import ScoreStore
-
-    return list(ScoreStore(out / name / "scoring" / "fast-2024.jsonl").records.values())
-
-
-def add_paired(rows: list[dict], out: Path, reference: str) -> None:
+def add_paired(rows: list[dict], records: dict[str, list[dict]], reference: str) -> None:
     """``paired_vs_reference`` on every row but the reference: per metric ``{value, ci95, n}`` of row - reference,
-    and ``realism_better_share``."""
+    and ``realism_better_share``. ``records``: each variant's per-scenario records (``run_one``)."""
     from niva.wosac.control_metrics import paired_difference
 
     names = [r["variant"] for r in rows]
     if reference not in names:
         raise SystemExit(f"--reference {reference!r}: no such variant (have {', '.join(names)})")
-    ref = scenario_rows(out, reference)
+    ref = records[reference]
     by_id = {r["scenario_id"]: r for r in ref}
     for r in rows:
         if r["variant"] == reference:
             continue
-        mine = scenario_rows(out, r["variant"])
+        mine = records[r["variant"]]
         paired = {key: paired_difference(mine, ref, field) for key, field in PAIRED}
         both = [m for m in mine if m["scenario_id"] in by_id]
         paired["realism_better_share"] = (sum(m["metametric"] > by_id[m["scenario_id"]]["metametric"] for m in both)
@@ -151,14 +146,19 @@ def main() -> int:
     for name, kw in map(parse_variant, args.variant):
         policy = kw.pop("policy", "niva")  # e.g. policy=niva-oracle-latents (a diagnostic oracle)
         jobs.append((name, policy, kw))
-    rows = [run_one(name, policy, kw, args.data, args.out, args) for name, policy, kw in jobs]
+    if args.reference and args.reference not in [name for name, _, _ in jobs]:
+        raise SystemExit(f"--reference {args.reference!r}: no such variant (have {', '.join(n for n, _, _ in jobs)})")
+    rows, records = [], {}
+    for name, policy, kw in jobs:
+        row, records[name] = run_one(name, policy, kw, args.data, args.out, args)
+        rows.append(row)
     base = {r["variant"]: r["realism_meta_metric"] for r in rows}
     if "log-replay" in base and "constant-velocity" in base:
         gap = base["log-replay"] - base["constant-velocity"]
         for r in rows:
             r["gap_closed"] = (r["realism_meta_metric"] - base["constant-velocity"]) / gap if gap else None
     if args.reference:
-        add_paired(rows, args.out, args.reference)
+        add_paired(rows, records, args.reference)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "levers.json", json.dumps({"rows": rows, "data": args.data,
                                                             "rollouts": args.rollouts,

@@ -25,7 +25,9 @@ D = ``cfg.d_model`` (also the latent width S), O = 4 (action dim), K intentions,
     model.infer_intention(batch) -> probs [B,N,K]                    # the E-step q(z) (open-loop marginal lik.,
                                                                      # estep_intention: also the loss's)
     model.intention_prior() -> log pi [K];  model.loss(batch) -> (loss, logs)   # training objective (section 6)
+    model.intention_log_likelihood(batch) -> (ll [B,N,K], seen [B,N])  # the E-step's scores before prior / goal
     model.goal_log_likelihood(batch) -> (ll [B,N,K], has_goal [B,N])  # the goal lever (estep_goal_weight > 0)
+    model.map_query(batch) -> MapQuery      # what the conditional prior and the goal head read (one search)
 
 ``step`` takes the *world* pose (x, y, z, heading, translated by ``batch.origin``) of every agent at the new step
 and derives the action and the agent-token features itself (``niva.data.features.agent_token_features``), so
@@ -47,6 +49,7 @@ import math
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -283,6 +286,17 @@ class TemporalBlock(nn.Module):
         keys, rel, mask = keys_fn(xn)
         x = x + self.drop(self.attn(xn, keys, rel, mask))
         return x + self.mlp(self.ln2(x))
+
+
+class MapQuery(NamedTuple):
+    """A ``MapQueryHead``'s inputs (``Niva.map_query``): each agent's token [B,N,D] and its nearest map/signal
+    tokens: key table [B,R,D], indices [B,N,1,k], relative geometry [B,N,1,k,D], mask [B,N,1,k]."""
+
+    token: torch.Tensor
+    table: torch.Tensor
+    idx: torch.Tensor
+    rel: torch.Tensor
+    mask: torch.Tensor
 
 
 class MapQueryHead(nn.Module):
@@ -958,6 +972,17 @@ class Niva(nn.Module):
         return torch.stack(out, dim=-1)
 
     @torch.no_grad()
+    def intention_log_likelihood(self, batch: NivaBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(ll [B,N,K], seen [B,N])``: the open-loop log-likelihood of each agent's logged future under each
+        intention (the E-step's scores before prior and goal; dropout off), and the agents that have a target.
+        What the E-step margins of ``bench/latent_visibility.py`` are made of."""
+        with self._eval_mode():
+            tokens, actions, action_valid = self._batch_tokens(batch)
+            target, target_valid = self._targets(actions, action_valid, batch.agent_type)
+            ll = self._open_loop_loglik(batch, tokens, target, target_valid)
+        return ll, batch.agent_mask & target_valid.any(-1)
+
+    @torch.no_grad()
     def infer_intention(self, batch: NivaBatch) -> torch.Tensor:
         """The E-step ``q(z)`` [B,N,K] of ``batch`` (dropout off)."""
         with self._eval_mode():
@@ -976,10 +1001,14 @@ class Niva(nn.Module):
         One definition for training (``loss``) and inference."""
         with self._eval_mode():
             ll = self._open_loop_loglik(batch, tokens.detach(), target, target_valid)
+            prior_needed = self.cfg.estep_use_prior and log_prior is None and self.intention_cond is not None
+            goal_needed = self.goal_head is not None and goal_ll is None
+            query = self.map_query(batch, tokens=tokens) if prior_needed or goal_needed else None
             if self.cfg.estep_use_prior:
-                ll = ll + (self.intention_log_prior(batch, tokens=tokens) if log_prior is None else log_prior.detach())
+                ll = ll + (self.intention_log_prior(batch, tokens=tokens, query=query) if log_prior is None
+                           else log_prior.detach())
             if self.goal_head is not None:
-                g_ll, ok = self.goal_log_likelihood(batch, tokens=tokens) if goal_ll is None else goal_ll
+                g_ll, ok = self.goal_log_likelihood(batch, tokens=tokens, query=query) if goal_ll is None else goal_ll
                 ll = ll + self.cfg.estep_goal_weight * torch.where(ok[..., None], g_ll.detach(), 0.0)
         return torch.softmax(ll.float(), dim=-1)
 
@@ -1004,9 +1033,10 @@ class Niva(nn.Module):
         first = torch.where(batch.valid, steps, torch.full_like(steps, T)).amin(-1).clamp(max=T - 1)
         return torch.where(last_before >= 0, last_before, first)
 
-    def _run_map_query_head(self, head: MapQueryHead, batch: NivaBatch, ctx: SceneContext | None,
-                            tokens: torch.Tensor | None) -> torch.Tensor:
-        """``head`` [B,N,n_out] on each agent's token at ``_prior_index`` and its nearest map/signal tokens."""
+    def map_query(self, batch: NivaBatch, ctx: SceneContext | None = None,
+                  tokens: torch.Tensor | None = None) -> MapQuery:
+        """What a ``MapQueryHead`` reads: each agent's token at ``_prior_index`` and its nearest map/signal tokens
+        there. One search serves both heads (the conditional prior and the goal head) of a batch."""
         B, N = batch.agent_mask.shape
         ctx = self.encode_context(batch) if ctx is None else ctx
         if tokens is None:
@@ -1018,21 +1048,23 @@ class Niva(nn.Module):
         time = (ti.to(tokens.dtype) * self.cfg.dt)[..., None]
         step = batch.current_index[:1].clamp(max=ctx.sig_valid.shape[1] - 1)
         (table, idx, rel, mask), _ = self._map_keys(ctx, pose3, time, step, self.cfg.n_map)
-        return head(tok, table, idx, rel, mask)
+        return MapQuery(tok, table, idx, rel, mask)
 
     def intention_log_prior(self, batch: NivaBatch, ctx: SceneContext | None = None,
-                            tokens: torch.Tensor | None = None) -> torch.Tensor:
+                            tokens: torch.Tensor | None = None, query: MapQuery | None = None) -> torch.Tensor:
         """``log p(z)`` per agent [B,N,K]: the paper's global ``log pi`` broadcast, or the conditional prior
-        ``log p(z | O_<=Th, M)`` (``intention_prior="conditional"``)."""
+        ``log p(z | O_<=Th, M)`` (``intention_prior="conditional"``). ``query``: ``map_query``'s, when the
+        caller has it."""
         B, N = batch.agent_mask.shape
         if self.intention_cond is None:
             return self.intention_prior().expand(B, N, -1)
-        logits = self._run_map_query_head(self.intention_cond, batch, ctx, tokens)
+        logits = self.intention_cond(*(query or self.map_query(batch, ctx, tokens)))
         return torch.log_softmax(logits.float(), dim=-1)
 
     def goal_log_likelihood(self, batch: NivaBatch, ctx: SceneContext | None = None,
                             tokens: torch.Tensor | None = None, goal_pose: torch.Tensor | None = None,
-                            goal_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                            goal_valid: torch.Tensor | None = None,
+                            query: MapQuery | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log N(goal; m_k, v_k) [B,N,K], has_goal [B,N])`` of the goal head (``niva.model.goals``): where each
         agent ends up (``goal_pose`` / ``goal_valid`` [B,N,T,4] / [B,N,T], default the batch's own) under each
         intention, from what it has seen by "now". Needs ``estep_goal_weight > 0``."""
@@ -1042,7 +1074,7 @@ class Niva(nn.Module):
         valid = batch.valid if goal_valid is None else goal_valid
         goal, ok = goal_target(pose, valid, self._prior_index(batch), batch.current_index)
         ok = ok & batch.agent_mask
-        out = self._run_map_query_head(self.goal_head, batch, ctx, tokens)
+        out = self.goal_head(*(query or self.map_query(batch, ctx, tokens)))
         return goal_log_likelihood(goal, out), ok
 
     def observations(self, actions, action_valid, agent_type, prev_actions=None, prev_valid=None):
@@ -1085,10 +1117,12 @@ class Niva(nn.Module):
         else:  # closed-loop fine-tuning: from each (simulated) state, the step back onto the logged next pose
             rec, rec_valid = recovery_actions(batch.pose, batch.valid, target_pose, target_valid)
             target, tv = self._targets(rec, rec_valid, batch.agent_type, actions, action_valid)
-        log_prior = self.intention_log_prior(batch, ctx, tokens)  # [B,N,K]
+        query = self.map_query(batch, ctx, tokens) if self.intention_cond is not None or self.goal_head is not None \
+            else None
+        log_prior = self.intention_log_prior(batch, ctx, tokens, query)  # [B,N,K]
         goal_ll = None
         if self.goal_head is not None:  # the goal of the log (fine-tuning) or of the batch itself
-            goal_ll = self.goal_log_likelihood(batch, ctx, tokens, target_pose, target_valid)
+            goal_ll = self.goal_log_likelihood(batch, ctx, tokens, target_pose, target_valid, query)
         q_z = self.estep_intention(batch, tokens, target, tv, log_prior, goal_ll)
         k_star = q_z.argmax(dim=-1)
         # q(b), reparameterised

@@ -93,6 +93,33 @@ def test_the_estep_follows_the_goal_and_the_loss_trains_the_head():
     assert float(logs["goal_agents"]) == float(has_goal.sum()) and math.isfinite(float(logs["goal_nll"]))
 
 
+def test_both_heads_read_one_map_search(monkeypatch):
+    """The conditional prior and the goal head share ``map_query``: the loss and the E-step search the map once
+    for them, and a shared query gives what each head computes alone."""
+    model = _goal_model(intention_prior="conditional", estep_use_prior=True)
+    model.eval()
+    batch = batch_of(scenes(), model.cfg)
+    query = model.map_query(batch)
+    torch.testing.assert_close(model.intention_log_prior(batch, query=query), model.intention_log_prior(batch))
+    torch.testing.assert_close(model.goal_log_likelihood(batch, query=query)[0], model.goal_log_likelihood(batch)[0])
+    calls = []
+    real = Niva.map_query
+    monkeypatch.setattr(Niva, "map_query", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+    model.loss(batch)
+    assert len(calls) == 1
+    calls.clear()
+    model.infer_intention(batch)
+    assert len(calls) == 1
+
+
+def test_the_open_loop_intention_likelihood_is_what_the_estep_softmaxes():
+    model = _goal_model(estep_goal_weight=0.0, estep_use_prior=False)
+    batch = batch_of(scenes(), model.cfg)
+    ll, seen = model.intention_log_likelihood(batch)
+    assert ll.shape == (*batch.agent_mask.shape, model.cfg.num_intentions) and bool(seen.any())
+    torch.testing.assert_close(torch.softmax(ll, -1)[seen], model.infer_intention(batch)[seen])
+
+
 def test_restarted_intentions_copy_the_goal_component_a_little_off():
     model = _goal_model(intention_reset_every=10)
     model.intention_usage.copy_(torch.tensor([0.0, 95.0, 5.0]))
