@@ -29,7 +29,7 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # Fields added after models were trained and cached under a hash of the whole config (the shipped checkpoint's
 # provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
-HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight"})
+HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means"})
 
 
 class ConfigError(ValueError, NivaError):
@@ -126,6 +126,10 @@ class NivaConfig:
     # of the agent's logged end pose under each intention's goal (a head on the history and map, trained on the
     # assigned intention's goal), so intentions sort agents by where they go; 0 = the paper's E-step.
     estep_goal_weight: float = 0.0
+    # [choice beyond the paper] with the goal lever, how the K goal means are made (niva.model.goals.goal_components):
+    # "free", each intention's mean its own head output; "anchored", a learned anchor per intention plus one context
+    # offset shared by all, so a code is the same displacement in every scene.
+    goal_means: str = "free"
     open_loop_nll_weight: float = 0.0  # [choice] extra weight on the open-loop prior NLL (spec: 0).
     batch_size: int = 12  # scenarios per optimiser step, over all processes (paper: 12 on 4 GPUs).
     lr: float = 2e-4
@@ -163,6 +167,8 @@ class NivaConfig:
             raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
         if self.estep_goal_weight < 0:
             raise ConfigError(f"estep_goal_weight must be >= 0 (0 = the paper's E-step), got {self.estep_goal_weight}")
+        if self.goal_means not in ("free", "anchored"):
+            raise ConfigError(f"goal_means must be 'free' or 'anchored', got {self.goal_means!r}")
         if self.intention_prior not in ("global", "conditional"):
             raise ConfigError(f"intention_prior must be 'global' (paper) or 'conditional', "
                               f"got {self.intention_prior!r}")

@@ -11,7 +11,13 @@ components are the intentions. The E-step then sorts agents by destination, and 
 
 - :func:`goal_target`: the goal of every agent: its pose at the window's last step in the frame of its pose at
   the summary step, scaled by :data:`GOAL_SCALE` (along, across, heading change), with its validity.
-- :func:`goal_log_likelihood`: ``log N(goal; m_k, diag v_k)`` [B,N,K] from the head's output.
+- :func:`goal_components`: the head's output as per-intention means and log-variances, in one of two forms
+  (``NivaConfig.goal_means``): ``free``, every intention's mean its own output of the head (``m_k = f_k(h)``), or
+  ``anchored``, a learned anchor per intention plus one context offset shared by all (``m_k = a_k + f(h)``). Why the
+  second: with free means a code's destination may differ from context to context (a code can stand for "left" in
+  one scene and "straight" in another); with anchors every code is one fixed displacement from where the context
+  says the agent is heading, the same everywhere, which is what a reader of the codes needs.
+- :func:`goal_log_likelihood`: ``log N(goal; m_k, diag v_k)`` [B,N,K].
 - :func:`kmeans_anchors`: K distinct starting means from one batch of goals (farthest-point seeding + a few Lloyd
   steps), so the K components start apart instead of tied (a tie gives every agent to one code).
 """
@@ -45,12 +51,37 @@ def goal_target(pose: torch.Tensor, valid: torch.Tensor, index: torch.Tensor,
     return torch.where(ok[..., None], goal, torch.zeros_like(goal)), ok
 
 
-def goal_log_likelihood(goal: torch.Tensor, head_out: torch.Tensor) -> torch.Tensor:
-    """``log N(goal; m_k, diag exp(lv_k))`` [B,N,K]; ``head_out`` [B,N,K * 2 * GOAL_DIM] holds per intention the
-    mean then the log-variance (clamped to :data:`GOAL_LOG_VAR`)."""
-    B, N = goal.shape[:2]
-    mean, log_var = head_out.float().reshape(B, N, -1, 2, GOAL_DIM).unbind(dim=3)
-    log_var = log_var.clamp(*GOAL_LOG_VAR)
+GOAL_MEANS = ("free", "anchored")
+
+
+def goal_head_outputs(num_intentions: int, means: str) -> int:
+    """How many numbers the goal head emits per agent: ``free``, K means and K log-variances; ``anchored``, one
+    shared offset and K log-variances (the K anchors are parameters of the model)."""
+    if means not in GOAL_MEANS:
+        raise ValueError(f"goal_means must be one of {GOAL_MEANS}, got {means!r}")
+    return num_intentions * 2 * GOAL_DIM if means == "free" else (1 + num_intentions) * GOAL_DIM
+
+
+def goal_components(head_out: torch.Tensor, anchors: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mean, log_var)`` [B,N,K,GOAL_DIM] of the head's output [B,N,n] (:func:`goal_head_outputs`). Without
+    ``anchors``, the free form: per intention the mean then the log-variance. With ``anchors`` [K,GOAL_DIM], the
+    anchored form: the first GOAL_DIM numbers are the offset every intention shares (``m_k = a_k + offset``), the
+    rest the K log-variances. Log-variances are clamped to :data:`GOAL_LOG_VAR`."""
+    out = head_out.float()
+    B, N = out.shape[:2]
+    if anchors is None:
+        mean, log_var = out.reshape(B, N, -1, 2, GOAL_DIM).unbind(dim=3)
+    else:
+        offset, rest = out[..., :GOAL_DIM], out[..., GOAL_DIM:]
+        mean = offset[:, :, None] + anchors.float()
+        log_var = rest.reshape(B, N, -1, GOAL_DIM)
+    return mean, log_var.clamp(*GOAL_LOG_VAR)
+
+
+def goal_log_likelihood(goal: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
+    """``log N(goal; m_k, diag exp(lv_k))`` [B,N,K] of ``goal`` [B,N,GOAL_DIM] under the components
+    [B,N,K,GOAL_DIM] of :func:`goal_components`."""
     err = goal.float()[:, :, None] - mean
     return -0.5 * ((err * err) * (-log_var).exp() + log_var + math.log(2 * math.pi)).sum(-1)
 

@@ -78,7 +78,14 @@ from niva.model.actions import (
 )
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
-from niva.model.goals import GOAL_DIM, goal_log_likelihood, goal_target, kmeans_anchors
+from niva.model.goals import (
+    GOAL_DIM,
+    goal_components,
+    goal_head_outputs,
+    goal_log_likelihood,
+    goal_target,
+    kmeans_anchors,
+)
 from niva.model.neighbours import (
     MapCandidates,
     build_candidates,
@@ -475,9 +482,12 @@ class Niva(nn.Module):
         # the goal lever (niva.model.goals): built last, on a forked random stream, and initialised last, so every
         # other parameter draws exactly as without it
         self.goal_head = None
+        self.goal_anchor = None  # [K, GOAL_DIM]: the anchored form's per-intention displacement (goal_means)
         if cfg.estep_goal_weight > 0:
             with torch.random.fork_rng(devices=[]):
-                self.goal_head = MapQueryHead(cfg, cfg.num_intentions * 2 * GOAL_DIM)
+                self.goal_head = MapQueryHead(cfg, goal_head_outputs(cfg.num_intentions, cfg.goal_means))
+            if cfg.goal_means == "anchored":
+                self.goal_anchor = nn.Parameter(torch.zeros(cfg.num_intentions, GOAL_DIM))
             self.register_buffer("goal_anchored", torch.zeros((), dtype=torch.bool))  # saved: a resume keeps it
         self.initialize_weights()
 
@@ -529,20 +539,28 @@ class Niva(nn.Module):
                 fc2.weight[k] = fc2.weight[src]
                 fc2.bias[k] = fc2.bias[src]
             if self.goal_head is not None:  # the copy's goal starts a little off the source's, so they split
-                fc2, width = self.goal_head.mlp.fc2, 2 * GOAL_DIM
-                rows, src_rows = slice(k * width, (k + 1) * width), slice(src * width, (src + 1) * width)
-                fc2.weight[rows] = fc2.weight[src_rows]
-                fc2.bias[rows] = fc2.bias[src_rows]
-                fc2.bias[k * width : k * width + GOAL_DIM] += 0.1 * torch.randn(GOAL_DIM, generator=generator).to(w)
+                fc2, nudge = self.goal_head.mlp.fc2, 0.1 * torch.randn(GOAL_DIM, generator=generator).to(w)
+                if self.goal_anchor is None:  # free: the intention's mean and log-variance rows
+                    width = 2 * GOAL_DIM
+                    rows, src_rows = slice(k * width, (k + 1) * width), slice(src * width, (src + 1) * width)
+                    fc2.weight[rows] = fc2.weight[src_rows]
+                    fc2.bias[rows] = fc2.bias[src_rows]
+                    fc2.bias[k * width : k * width + GOAL_DIM] += nudge
+                else:  # anchored: its anchor and log-variance rows (after the shared offset)
+                    rows = slice((1 + k) * GOAL_DIM, (2 + k) * GOAL_DIM)
+                    src_rows = slice((1 + src) * GOAL_DIM, (2 + src) * GOAL_DIM)
+                    fc2.weight[rows] = fc2.weight[src_rows]
+                    fc2.bias[rows] = fc2.bias[src_rows]
+                    self.goal_anchor[k] = self.goal_anchor[src] + nudge
         return dead
 
     @torch.no_grad()
     def anchor_goals(self, batches: Iterable[NivaBatch]) -> int:
         """Start the goal head's K means apart: at the k-means centres (``niva.model.goals.kmeans_anchors``) of the
-        goals in ``batches`` (the first training batches), as the output biases; marks the model anchored (a
-        resumed run does not redo it). Returns the number of goals used (0: none, the head is left as it is).
-        Why: a fresh head gives every intention nearly the same goal, and a hard E-step then hands every agent
-        to one of them."""
+        goals in ``batches`` (the first training batches), as the output biases of the means (``goal_means="free"``)
+        or as the anchors (``"anchored"``); marks the model anchored (a resumed run does not redo it). Returns the
+        number of goals used (0: none, the head is left as it is). Why: a fresh head gives every intention nearly
+        the same goal, and a hard E-step then hands every agent to one of them."""
         if self.goal_head is None:
             return 0
         goals = []
@@ -553,8 +571,11 @@ class Niva(nn.Module):
         if len(found) == 0:
             return 0
         anchors = kmeans_anchors(found, self.cfg.num_intentions)
-        bias = self.goal_head.mlp.fc2.bias.view(self.cfg.num_intentions, 2, GOAL_DIM)
-        bias[:, 0] = anchors.to(bias)
+        if self.goal_anchor is not None:  # anchored: the anchors themselves (the shared offset starts at ~0)
+            self.goal_anchor.copy_(anchors)
+        else:  # free: the output biases of the means
+            bias = self.goal_head.mlp.fc2.bias.view(self.cfg.num_intentions, 2, GOAL_DIM)
+            bias[:, 0] = anchors.to(bias)
         self.goal_anchored.fill_(True)
         return len(found)
 
@@ -1075,7 +1096,7 @@ class Niva(nn.Module):
         goal, ok = goal_target(pose, valid, self._prior_index(batch), batch.current_index)
         ok = ok & batch.agent_mask
         out = self.goal_head(*(query or self.map_query(batch, ctx, tokens)))
-        return goal_log_likelihood(goal, out), ok
+        return goal_log_likelihood(goal, *goal_components(out, self.goal_anchor)), ok
 
     def observations(self, actions, action_valid, agent_type, prev_actions=None, prev_valid=None):
         """Normalised observation-space actions [B,N,T,4] and validity: the displacement actions as they are, or
@@ -1186,6 +1207,7 @@ class Niva(nn.Module):
         for name, p in self.named_parameters():
             key = name.split(".")[0]
             key = "intention" if key in ("intention_logits", "intention_cond") else key
+            key = "goal_head" if key == "goal_anchor" else key
             key = "recognition" if key.startswith("recog") else key
             key = "closed_loop_heads" if key in ("ln_out", "head_dlogvar", "style_proj") else key
             key = "prior_heads" if key in ("ln_prior", "head_mu_hat", "head_logvar_hat", "action_skip") else key

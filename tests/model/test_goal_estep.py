@@ -7,11 +7,20 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import pytest
 import torch
 from model_fixtures import batch_of, scenes, tiny_config
 
-from niva.model.config import NivaConfig
-from niva.model.goals import GOAL_DIM, GOAL_SCALE, goal_log_likelihood, goal_target, kmeans_anchors
+from niva.model.config import ConfigError, NivaConfig
+from niva.model.goals import (
+    GOAL_DIM,
+    GOAL_SCALE,
+    goal_components,
+    goal_head_outputs,
+    goal_log_likelihood,
+    goal_target,
+    kmeans_anchors,
+)
 from niva.model.niva import Niva
 from niva.model.provenance import config_fingerprint
 
@@ -46,11 +55,26 @@ def test_goal_is_the_end_pose_in_the_agent_frame_at_now():
 def test_goal_density_is_the_diagonal_gaussian():
     torch.manual_seed(0)
     goal = torch.randn(2, 3, GOAL_DIM)
-    out = torch.randn(2, 3, 4 * 2 * GOAL_DIM)
-    ll = goal_log_likelihood(goal, out)
+    out = torch.randn(2, 3, goal_head_outputs(4, "free"))
+    ll = goal_log_likelihood(goal, *goal_components(out))
     mean, log_var = out.reshape(2, 3, 4, 2, GOAL_DIM).unbind(3)
     want = torch.distributions.Normal(mean, (0.5 * log_var).exp()).log_prob(goal[:, :, None]).sum(-1)
     torch.testing.assert_close(ll, want)
+
+
+def test_anchored_means_are_one_displacement_per_intention_plus_a_shared_offset():
+    torch.manual_seed(0)
+    anchors = torch.tensor([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]])
+    out = torch.randn(2, 3, goal_head_outputs(2, "anchored"))
+    assert out.shape[-1] == 3 * GOAL_DIM  # one offset + two log-variances
+    mean, log_var = goal_components(out, anchors)
+    torch.testing.assert_close(mean[:, :, 0], out[..., :GOAL_DIM])
+    torch.testing.assert_close(mean[:, :, 1] - mean[:, :, 0], anchors[1].expand(2, 3, GOAL_DIM))
+    torch.testing.assert_close(log_var, out[..., GOAL_DIM:].reshape(2, 3, 2, GOAL_DIM))
+    with pytest.raises(ValueError, match="goal_means"):
+        goal_head_outputs(2, "tied")
+    with pytest.raises(ConfigError, match="goal_means"):
+        tiny_config(goal_means="tied")
 
 
 def test_kmeans_anchors_find_separated_clusters():
@@ -132,6 +156,32 @@ def test_restarted_intentions_copy_the_goal_component_a_little_off():
         assert torch.equal(fc2.bias[k * width + GOAL_DIM:(k + 1) * width], fc2.bias[width + GOAL_DIM:2 * width])
 
 
+def test_anchored_goals_start_at_kmeans_restart_off_the_source_and_lead_the_estep():
+    model = _goal_model(goal_means="anchored", estep_goal_weight=1e4)
+    batch = batch_of(scenes(), model.cfg)
+    assert model.anchor_goals([batch]) > 0
+    goal, has_goal = goal_target(batch.pose, batch.valid, model._prior_index(batch), batch.current_index)
+    has_goal = has_goal & batch.agent_mask
+    torch.testing.assert_close(model.goal_anchor.detach(), kmeans_anchors(goal[has_goal], model.cfg.num_intentions))
+    with torch.no_grad():  # no context offset, unit variances: the nearest anchor wins the E-step
+        model.goal_head.mlp.fc2.weight.zero_()
+        model.goal_head.mlp.fc2.bias.zero_()
+    nearest = torch.cdist(goal[has_goal], model.goal_anchor.detach()).argmin(-1)
+    assert torch.equal(model.infer_intention(batch)[has_goal].argmax(-1), nearest)
+    model.train()
+    loss, _ = model.loss(batch)
+    loss.backward()
+    assert float(model.goal_anchor.grad.abs().sum()) > 0  # the M-step moves the anchors
+    model.intention_usage.copy_(torch.tensor([0.0, 95.0, 5.0]))
+    before = model.goal_anchor.detach().clone()
+    assert model.reset_dead_intentions(torch.Generator().manual_seed(0)) == [0, 2]
+    for k in (0, 2):
+        off = (model.goal_anchor[k] - before[1]).detach()
+        assert 0 < float(off.abs().max()) < 1.0
+    assert "goal_means" not in NivaConfig.profile("cpu").hashed_fields()
+    assert NivaConfig.profile("cpu").replace(goal_means="anchored").hashed_fields()["goal_means"] == "anchored"
+
+
 def test_training_anchors_once_and_a_resume_keeps_the_anchors(tmp_path):
     from niva.model.train import train
 
@@ -155,7 +205,8 @@ def test_off_the_paper_model_draws_and_hashes_as_before():
         assert torch.equal(p, mine[name]), name
     cfg = NivaConfig.profile("cpu")
     assert "estep_goal_weight" not in cfg.hashed_fields()
-    assert cfg.hashed_fields() == {k: v for k, v in cfg.to_dict().items() if k != "estep_goal_weight"}
+    assert cfg.hashed_fields() == {k: v for k, v in cfg.to_dict().items()
+                                   if k not in ("estep_goal_weight", "goal_means")}
     on = dataclasses.replace(cfg, estep_goal_weight=2.0)
     assert on.hashed_fields()["estep_goal_weight"] == 2.0
     assert config_fingerprint(on) != config_fingerprint(cfg)
