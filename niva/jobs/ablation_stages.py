@@ -139,8 +139,9 @@ def train_model(spec: AblationSpec, cell: Cell, data: DataSet, out_dir: Path) ->
         num_parameters=int(result.num_parameters),
         peak_train_memory_mb=float(result.peak_memory_bytes) / 2**20,
         memory_measure=str(result.peak_memory_kind),
-        train_wall_s=float(result.wall_s),
+        train_wall_s=float(result.total_wall_s),  # every session: a resumed cell's model cost all of them
         info={"steps": result.steps, "scenarios_per_s": result.scenarios_per_s, "device": device,
+              "train_wall_s_this_session": float(result.wall_s),
               "num_train_scenarios": summary.get("num_train_scenarios"), "data_ratio": data_ratio,
               "val_final": result.val_final},
     )
@@ -191,7 +192,8 @@ def _train_with_launcher(spec: AblationSpec, cell: Cell, data: DataSet, out_dir:
     return TrainedModel(
         checkpoint=str(summary["checkpoint_path"]), num_parameters=int(summary["num_parameters"]),
         peak_train_memory_mb=float(summary["peak_memory_bytes"]) / 2**20,
-        memory_measure=str(summary["peak_memory_kind"]), train_wall_s=float(summary["wall_s"]),
+        memory_measure=str(summary["peak_memory_kind"]),
+        train_wall_s=float(summary.get("total_wall_s") or summary["wall_s"]),
         info={"steps": summary.get("steps"), "world_size": summary.get("world_size"),
               "num_train_scenarios": summary.get("num_train_scenarios"), "data_ratio": data_ratio,
               "launcher": shlex.join(cmd)},

@@ -63,12 +63,17 @@ class TrainResult:
     val_initial: dict[str, float] = field(default_factory=dict)
     val_final: dict[str, float] = field(default_factory=dict)
     out_dir: str = ""
+    # every session of the run: ``wall_s`` plus, after a resume, the earlier sessions' time up to their last
+    # checkpoint (what a resumed model cost; ``wall_s`` is this process's part only)
+    total_wall_s: float = 0.0
 
     def report(self) -> list[str]:
         """What ``niva train`` prints at the end: the checkpoint, its size and cost, validation NLL before -> after."""
         vi, vf = self.val_initial, self.val_final
         lines = [f"checkpoint: {self.checkpoint_path}",
-                 f"parameters: {self.num_parameters:,}   steps: {self.steps}   wall: {self.wall_s:.1f} s   "
+                 f"parameters: {self.num_parameters:,}   steps: {self.steps}   wall: {self.wall_s:.1f} s"
+                 + (f" (all sessions {self.total_wall_s:.1f} s)" if self.total_wall_s > self.wall_s + 0.05 else "")
+                 + "   "
                  f"throughput: {self.scenarios_per_s:.2f} scenarios/s   peak memory/batch: "
                  f"{self.peak_memory_bytes / 2**20:.1f} MiB ({self.peak_memory_kind})"]
         if vi and vf:
@@ -447,8 +452,8 @@ class _TrainLog:
 
 def _save(path: Path, model: Niva, optimizer, scheduler, run: _RunState, prov: dict[str, Any], cfg: NivaConfig,
           data: _Data, data_ratio: float, wall_s: float | None = None) -> None:
-    """The checkpoint of ``run.step`` (rank 0 only), its provenance brought up to date; ``wall_s`` at the end of
-    the run (added to the earlier sessions' wall time)."""
+    """The checkpoint of ``run.step`` (rank 0 only), its provenance brought up to date; ``wall_s``: this session's
+    wall time so far, added to the earlier sessions' (so a killed run's checkpoint still says what it cost)."""
     prov.update(steps=run.step, batch_size=cfg.batch_size, num_train_scenarios=data.num_scenarios,
                 val_final=run.history[-1] if run.history else None)
     if wall_s is not None:
@@ -560,7 +565,8 @@ def train(
                     if run.step >= data.total_steps:  # a plateau without fine-tuning steps: done
                         break
                 if run.step % cfg.checkpoint_every == 0 and proc.is_main:
-                    _save(ckpt_path, model, optimizer, scheduler, run, prov, cfg, data, data_ratio)
+                    _save(ckpt_path, model, optimizer, scheduler, run, prov, cfg, data, data_ratio,
+                          wall_s=time.time() - started)
             epoch += 1
     finally:
         bar.close()
@@ -580,6 +586,7 @@ def train(
         val_initial=run.val_initial,
         val_final=val_final,
         out_dir=str(out_dir),
+        total_wall_s=float(run.earlier_provenance.get("wall_s") or 0.0) + wall,
     )
     if proc.is_main:
         summary = {**asdict(result), "config": cfg.to_dict(), "device": str(dev), "world_size": proc.world,

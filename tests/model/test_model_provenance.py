@@ -53,6 +53,32 @@ def test_training_records_provenance_and_export_keeps_it(tmp_path):
         check_fits(target, data, profile="cpu")
 
 
+def test_a_killed_and_resumed_run_reports_the_wall_time_of_every_session(tmp_path, monkeypatch):
+    from niva.model.niva import Niva
+
+    cfg = tiny_config(max_steps=4, eval_every=1000, checkpoint_every=2)
+    real, calls = Niva.loss, []
+
+    def dies_at_step_3(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # the job killed after the step-2 checkpoint
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Niva, "loss", dies_at_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, train_cache=scenes(), out_dir=tmp_path, progress=False, tensorboard=False)
+    earlier = torch.load(tmp_path / "last.pt", weights_only=False)["provenance"]["wall_s"]
+    assert earlier > 0  # the periodic checkpoint says what the killed session had cost by then
+    monkeypatch.setattr(Niva, "loss", real)
+    res = train(cfg, train_cache=scenes(), out_dir=tmp_path, progress=False, tensorboard=False, resume=True)
+    assert res.steps == 4
+    assert res.total_wall_s == pytest.approx(earlier + res.wall_s)
+    assert "all sessions" in res.report()[1]
+    final = torch.load(tmp_path / "last.pt", weights_only=False)["provenance"]["wall_s"]
+    assert final == pytest.approx(res.total_wall_s)
+
+
 @pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="models/niva_cpu.pt is not in this checkout")
 def test_shipped_checkpoint_loads_and_fits_the_default_data(tmp_path):
     model, cfg = load_checkpoint(SHIPPED_CHECKPOINT)
