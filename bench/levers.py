@@ -80,14 +80,18 @@ def run_one(name: str, policy: str, kwargs: dict, data: str, out: Path, args) ->
 PAIRED = (("realism_meta_metric", "metametric"), ("min_ade", "min_average_displacement_error"))
 
 
+def check_reference(names: list[str], reference: str) -> None:
+    """Exit with one line if ``reference`` names no variant (``main`` checks before any rollout)."""
+    if reference not in names:
+        raise SystemExit(f"--reference {reference!r}: no such variant (have {', '.join(names)})")
+
+
 def add_paired(rows: list[dict], records: dict[str, list[dict]], reference: str) -> None:
     """``paired_vs_reference`` on every row but the reference: per metric ``{value, ci95, n}`` of row - reference,
     and ``realism_better_share``. ``records``: each variant's per-scenario records (``run_one``)."""
     from niva.wosac.control_metrics import paired_difference
 
-    names = [r["variant"] for r in rows]
-    if reference not in names:
-        raise SystemExit(f"--reference {reference!r}: no such variant (have {', '.join(names)})")
+    check_reference([r["variant"] for r in rows], reference)
     ref = records[reference]
     by_id = {r["scenario_id"]: r for r in ref}
     for r in rows:
@@ -146,8 +150,8 @@ def main() -> int:
     for name, kw in map(parse_variant, args.variant):
         policy = kw.pop("policy", "niva")  # e.g. policy=niva-oracle-latents (a diagnostic oracle)
         jobs.append((name, policy, kw))
-    if args.reference and args.reference not in [name for name, _, _ in jobs]:
-        raise SystemExit(f"--reference {args.reference!r}: no such variant (have {', '.join(n for n, _, _ in jobs)})")
+    if args.reference:
+        check_reference([name for name, _, _ in jobs], args.reference)
     rows, records = [], {}
     for name, policy, kw in jobs:
         row, records[name] = run_one(name, policy, kw, args.data, args.out, args)

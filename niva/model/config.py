@@ -30,6 +30,7 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means"})
+GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
 class ConfigError(ValueError, NivaError):
@@ -167,8 +168,8 @@ class NivaConfig:
             raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
         if self.estep_goal_weight < 0:
             raise ConfigError(f"estep_goal_weight must be >= 0 (0 = the paper's E-step), got {self.estep_goal_weight}")
-        if self.goal_means not in ("free", "anchored"):
-            raise ConfigError(f"goal_means must be 'free' or 'anchored', got {self.goal_means!r}")
+        if self.goal_means not in GOAL_MEANS:
+            raise ConfigError(f"goal_means must be one of {GOAL_MEANS}, got {self.goal_means!r}")
         if self.intention_prior not in ("global", "conditional"):
             raise ConfigError(f"intention_prior must be 'global' (paper) or 'conditional', "
                               f"got {self.intention_prior!r}")

@@ -29,6 +29,7 @@ import math
 import torch
 
 from niva.model.actions import wrap_angle
+from niva.model.config import GOAL_MEANS
 
 GOAL_DIM = 3  # (along, across, heading change)
 GOAL_SCALE = (20.0, 5.0, 0.5)  # m, m, rad: what one unit of the goal space is
@@ -49,9 +50,6 @@ def goal_target(pose: torch.Tensor, valid: torch.Tensor, index: torch.Tensor,
     goal = goal / goal.new_tensor(GOAL_SCALE)
     ok = valid[:, :, -1] & valid.gather(2, index[..., None])[..., 0] & (current_index < T - 1)[:, None]
     return torch.where(ok[..., None], goal, torch.zeros_like(goal)), ok
-
-
-GOAL_MEANS = ("free", "anchored")
 
 
 def goal_head_outputs(num_intentions: int, means: str) -> int:

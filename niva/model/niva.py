@@ -540,17 +540,16 @@ class Niva(nn.Module):
                 fc2.bias[k] = fc2.bias[src]
             if self.goal_head is not None:  # the copy's goal starts a little off the source's, so they split
                 fc2, nudge = self.goal_head.mlp.fc2, 0.1 * torch.randn(GOAL_DIM, generator=generator).to(w)
-                if self.goal_anchor is None:  # free: the intention's mean and log-variance rows
-                    width = 2 * GOAL_DIM
-                    rows, src_rows = slice(k * width, (k + 1) * width), slice(src * width, (src + 1) * width)
-                    fc2.weight[rows] = fc2.weight[src_rows]
-                    fc2.bias[rows] = fc2.bias[src_rows]
-                    fc2.bias[k * width : k * width + GOAL_DIM] += nudge
-                else:  # anchored: its anchor and log-variance rows (after the shared offset)
-                    rows = slice((1 + k) * GOAL_DIM, (2 + k) * GOAL_DIM)
-                    src_rows = slice((1 + src) * GOAL_DIM, (2 + src) * GOAL_DIM)
-                    fc2.weight[rows] = fc2.weight[src_rows]
-                    fc2.bias[rows] = fc2.bias[src_rows]
+                # an intention's output rows: free, its mean and log-variance; anchored, its log-variance (after
+                # the shared offset)
+                first, width = (0, 2 * GOAL_DIM) if self.goal_anchor is None else (GOAL_DIM, GOAL_DIM)
+                rows = slice(first + k * width, first + (k + 1) * width)
+                src_rows = slice(first + src * width, first + (src + 1) * width)
+                fc2.weight[rows] = fc2.weight[src_rows]
+                fc2.bias[rows] = fc2.bias[src_rows]
+                if self.goal_anchor is None:
+                    fc2.bias[rows.start : rows.start + GOAL_DIM] += nudge
+                else:
                     self.goal_anchor[k] = self.goal_anchor[src] + nudge
         return dead
 

@@ -316,6 +316,11 @@ class _RunState:
     val_initial: dict[str, float] = field(default_factory=dict)
     earlier_provenance: dict[str, Any] = field(default_factory=dict)  # of the sessions before a resume
 
+    @property
+    def earlier_wall_s(self) -> float:
+        """Wall time of the sessions before a resume, up to the checkpoint this one resumed from."""
+        return float(self.earlier_provenance.get("wall_s") or 0.0)
+
 
 def _resume(path: Path, cfg: NivaConfig, model: Niva, optimizer, scheduler, proc: _Process) -> _RunState:
     """Continue from ``path`` bit for bit: weights, optimiser, scheduler, every RNG state and the step. Only the
@@ -457,7 +462,7 @@ def _save(path: Path, model: Niva, optimizer, scheduler, run: _RunState, prov: d
     prov.update(steps=run.step, batch_size=cfg.batch_size, num_train_scenarios=data.num_scenarios,
                 val_final=run.history[-1] if run.history else None)
     if wall_s is not None:
-        prov["wall_s"] = float(run.earlier_provenance.get("wall_s") or 0.0) + wall_s  # all sessions of a resume
+        prov["wall_s"] = run.earlier_wall_s + wall_s  # all sessions of a resume
     save_checkpoint(path, model, optimizer, scheduler, run.step,
                     {"history": run.history, "val_initial": run.val_initial, "data_ratio": data_ratio,
                      "num_train_scenarios": data.num_scenarios, "provenance": prov})
@@ -586,7 +591,7 @@ def train(
         val_initial=run.val_initial,
         val_final=val_final,
         out_dir=str(out_dir),
-        total_wall_s=float(run.earlier_provenance.get("wall_s") or 0.0) + wall,
+        total_wall_s=run.earlier_wall_s + wall,
     )
     if proc.is_main:
         summary = {**asdict(result), "config": cfg.to_dict(), "device": str(dev), "world_size": proc.world,

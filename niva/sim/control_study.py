@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from niva.data.features import collate, nearest_leader, scene_features
-from niva.data.lane_graph import MANOEUVRES, LaneGraph, end_speed
+from niva.data.lane_graph import MANOEUVRES, LaneGraph, end_speed, wrap_angle
 from niva.data.scenario import CURRENT_TIME_INDEX, ScenarioArrays
 from niva.sim.batch import build_batch, scenario_seed, signal_schedule
 from niva.sim.niva_policy import NivaPolicy
@@ -178,7 +178,7 @@ def logged_future(arr: ScenarioArrays, graph: LaneGraph, track: int) -> LoggedFu
     label = graph.classify((x0, y0, h0), (tr.x[track, e], tr.y[track, e], tr.heading[track, e]),
                            end_speed(np.stack([tr.x[track], tr.y[track]], -1), v),
                            np.stack([tr.x[others, e], tr.y[others, e]], -1))
-    turn = (float(tr.heading[track, e]) - h0 + np.pi) % (2 * np.pi) - np.pi
+    turn = float(wrap_angle(float(tr.heading[track, e]) - h0))
     return LoggedFuture(e, (c * dx + s * dy, -s * dx + c * dy), turn, label)
 
 
