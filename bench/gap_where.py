@@ -8,7 +8,9 @@ sits at the rule's bumper gap (``--gap`` +- 0.15 m). Held steps are split by the
 way, oncoming, crossing), whether it stands (< 0.5 m/s), whether the two hold each other (a deadlock: each is the
 other's leader) and whether the follower in the log had a leader within 5 m at that step too (a queue the log
 also has). Per vehicle rollout the mean speed over the log's valid future steps is set against the log's, split by
-rollouts that were ever held and those that never were: what minADE pays for the rule.
+rollouts that were ever held and those that never were: what minADE pays for the rule. A vehicle that stands at
+the end where the log still drives is put down to a leader at the gap, a road edge, a stop line ahead (red or green
+in the log at that step), or none of these (the model stops by itself).
 """
 
 from __future__ import annotations
@@ -36,8 +38,31 @@ def _speed(xyzh: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch
     return torch.cat([z, d], -1), torch.cat([torch.zeros_like(ok[..., :1]), ok], -1)
 
 
+def _at_stop_line(pose: torch.Tensor, signals, t: int) -> str | None:
+    """Whether a vehicle at ``pose`` (x, y, z, heading) stands before a stop line (0-25 m ahead, within 2.5 m to
+    the side): "before a red light" if its lane's logged state at step ``t`` is a stop state, "before a green
+    light" otherwise (stopped where the light lets it go); None if no stop line is there."""
+    from niva.data.features import RED_STATES
+
+    x, y, h = float(pose[0]), float(pose[1]), float(pose[3])
+    c, s = math.cos(h), math.sin(h)
+    found = None
+    for j in range(signals.num_lanes):
+        sp = signals.stop_point[j]
+        if not np.isfinite(sp).all():
+            continue
+        lx = c * (sp[0] - x) + s * (sp[1] - y)
+        ly = -s * (sp[0] - x) + c * (sp[1] - y)
+        if 0.0 < lx < 25.0 and abs(ly) < 2.5:
+            if int(signals.state[min(t, signals.state.shape[0] - 1), j]) in RED_STATES:
+                return "before a red light"
+            found = "before a green light"
+    return found
+
+
 def main() -> int:
     from niva.data.features import nearest_leader
+    from niva.data.scenario import scenario_from_proto
     from niva.wosac.diagnose import STALLED, STILL_MOVING, TYPE_NAMES
     from niva.wosac.fast.batch import collate
     from niva.wosac.fast.prepare import prepare
@@ -68,6 +93,7 @@ def main() -> int:
         n_eval = prepared.n_eval
         edge = compute_features(b).distance_to_road_edge[0]  # [A, evaluated, 80] (> 0: off the road)
         heading = pose[..., 3]  # [A, N, 91]
+        signals = scenario_from_proto(scenario).signals
         for a in range(1, A):
             for n in range(N):
                 if int(kinds[n]) not in (1, 3):
@@ -103,10 +129,12 @@ def main() -> int:
                 last = int(torch.nonzero(sv)[-1]) + T0
                 stuck = float(speed[a, n, last]) < STALLED and float(speed[0, n, last]) > STILL_MOVING
                 rollouts["vehicle"].append((log_v, sim_v, ever, stuck))
-                if stuck:  # what stops it: a leader at the gap, a road edge within 0.3 m, or neither (the model)
+                if stuck:  # what stops it: a leader at the gap, a road edge within 0.3 m, a stop line (red or
+                    # green in the log at that step), or none of these (the model)
                     behind = bool(has[a, last, n]) and float(gap[a, last, n]) < args.gap + 0.5
                     at_edge = float(edge[a, n, last - T0]) > -0.3
-                    why = "behind a leader" if behind else "at a road edge" if at_edge else "neither"
+                    why = "behind a leader" if behind else "at a road edge" if at_edge else \
+                        _at_stop_line(pose[a, n, last], signals, last) or "neither"
                     stuck_why[why] += 1
     total = held[("all",)]
     print(f"held steps (kinematic agents at the {args.gap} m gap): {total}")
