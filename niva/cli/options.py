@@ -49,8 +49,8 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
-_NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "road_guard",
-                 "rest_speed", "intention", "aggressiveness", "style_direction")
+_NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
+                 "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
 def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +72,9 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--safety-gap", type=float, default=None, metavar="M",
                    help="kinematic-space checkpoints: cap vehicle steps to keep M metres to the leader (0 = off; "
                         "default: the checkpoint's sample_safety_gap)")
+    g.add_argument("--gap-brake", type=non_negative_float, default=None, metavar="B",
+                   help="with the safety gap: brake for the leader in time, at B m/s^2 (Gipps' safe speed; 0 = stop "
+                        "at the gap in one step; default: the checkpoint's sample_gap_brake)")
     g.add_argument("--road-guard", choices=("true", "false"), default=None,
                    help="vehicle/cyclist steps never take the box further off the road (niva.sim.road_guard; "
                         "default: the checkpoint's sample_road_guard)")

@@ -110,11 +110,22 @@ def max_curvature(agent_type: torch.Tensor) -> torch.Tensor:
 
 
 def cap_to_gap(action: torch.Tensor, gap: torch.Tensor, lead_dx: torch.Tensor, apply: torch.Tensor,
-               min_gap: float) -> torch.Tensor:
+               min_gap: float, brake: float = 0.0, dt: float = 0.1) -> torch.Tensor:
     """Cap the longitudinal step of ``action`` [..., 4] where ``apply`` so that the bumper ``gap`` to the leader,
     which advances by ``lead_dx`` (its last step), stays at least ``min_gap``: ``dx <= max(gap + lead_dx - min_gap,
-    0)``, the no-slip ``dy`` recomputed. The sampler's optional safety rule (``SamplerOptions.safety_gap``)."""
+    0)``, the no-slip ``dy`` recomputed. The sampler's optional safety rule (``SamplerOptions.safety_gap``).
+
+    ``brake`` > 0 (m/s^2) also caps the speed ``v = dx / dt`` at Gipps' safe speed: the largest ``v`` from which,
+    after this step, braking at ``brake`` stops within ``gap - min_gap`` plus the stopping distance of a leader at
+    ``v_l = lead_dx / dt`` braking as hard, ``v dt + v^2 / 2b <= gap - min_gap + v_l^2 / 2b``. Why: the plain cap
+    lets a vehicle keep its speed until the gap and then stop in one step (an impossible deceleration, and a
+    follower that stands where the log's, braking early, still rolls)."""
     cap = (gap + lead_dx.clamp(min=0.0) - min_gap).clamp(min=0.0)
+    if brake > 0:
+        v_lead = lead_dx.clamp(min=0.0) / dt
+        room = (gap - min_gap).clamp(min=0.0)
+        v_safe = -brake * dt + torch.sqrt((brake * dt) ** 2 + 2.0 * brake * room + v_lead**2)
+        cap = torch.minimum(cap, v_safe * dt)
     limit = apply & (action[..., 0] > cap)
     dx = torch.where(limit, cap, action[..., 0])
     dy = torch.where(limit, dx * torch.tan(0.5 * action[..., 3]), action[..., 1])

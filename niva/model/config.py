@@ -22,14 +22,14 @@ from niva.errors import NivaError
 # The sampling defaults a checkpoint carries: read at sampling time only, so they never change the trained function
 # (a resume may change them; the config fingerprint leaves them out).
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
-                             "sample_road_guard", "sample_rest_speed"})
+                             "sample_road_guard", "sample_rest_speed", "sample_gap_brake"})
 
 
 
 # Fields added after models were trained and cached under a hash of the whole config (the shipped checkpoint's
 # provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
-HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means"})
+HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -107,6 +107,10 @@ class NivaConfig:
     # [choice beyond the paper] kinematic space: cap a vehicle's step to keep this bumper gap (m) to its leader;
     # 0 = off (the learned model alone). A rule, not learned: measured as a lever.
     sample_safety_gap: float = 0.0
+    # [choice beyond the paper] with the safety gap: brake for the leader in time instead of stopping at the gap in
+    # one step - a vehicle's speed is capped where braking at this many m/s^2 (after one step) would no longer stop
+    # it at the gap behind a leader braking as hard (Gipps' safe speed). 0 = the last-moment cap alone. A rule.
+    sample_gap_brake: float = 0.0
     # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further off the road than it is
     # (niva.sim.road_guard). A rule, not learned: measured as a lever; False = the learned model alone.
     sample_road_guard: bool = False

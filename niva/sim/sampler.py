@@ -65,6 +65,9 @@ class SamplerOptions:
     # its corridor (as it stood after the last step, the leader advancing by its own last step) stays at least this
     # many metres; 0 = off (the model alone). A rule on top of the learned model - see README "Levers".
     safety_gap: float = 0.0
+    # with the safety gap: cap the speed so that braking at this many m/s^2 still stops at the gap behind a leader
+    # braking as hard (``niva.model.actions.cap_to_gap``); 0 = only the last-moment cap.
+    gap_brake: float = 0.0
     # vehicles' / cyclists' steps never take their box further off the road than it is (niva.sim.road_guard); a
     # rule on top of the learned model like the safety gap, off = the model alone.
     road_guard: bool = False
@@ -463,11 +466,13 @@ class ClosedLoopSampler:
         return torch.where(at_rest[..., None], torch.zeros_like(action), action)
 
     def _keep_gap(self, state: SamplerState, action: torch.Tensor) -> torch.Tensor:
-        """Cap kinematic agents' longitudinal steps so the bumper gap to their leader stays >= ``safety_gap``."""
+        """Cap kinematic agents' longitudinal steps so the bumper gap to their leader stays >= ``safety_gap`` (and,
+        with ``gap_brake``, so that they can still stop there braking that hard)."""
         has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size)
         has, gap, j = has[:, 0], gap[:, 0], j[:, 0]  # [BR, N]
         apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
-        return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, self.options.safety_gap)
+        return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, self.options.safety_gap,
+                          brake=self.options.gap_brake, dt=self.model.cfg.dt)
 
     def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> SamplerState:
         """``state`` with signal rows t.. (held until the next update) set to the harness's states [B, L] of step t:

@@ -295,6 +295,60 @@ def test_cap_to_gap_stops_a_follower_short_of_its_leader():
     assert torch.equal(out[2], action[2]) and torch.equal(out[3], action[3])  # far enough / not applied
 
 
+def test_gap_brake_caps_the_speed_where_braking_would_no_longer_stop_at_the_gap():
+    import math
+
+    from niva.model.actions import cap_to_gap
+
+    b, dt = 3.0, 0.1
+    action = torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 3)  # 10 m/s
+    gap = torch.tensor([12.0, 12.0, 200.0])  # 10 m of room behind a standing leader; one far away
+    lead_dx = torch.tensor([0.0, 1.0, 0.0])  # standing; driving 10 m/s
+    apply = torch.ones(3, dtype=torch.bool)
+    out = cap_to_gap(action, gap, lead_dx, apply, min_gap=2.0, brake=b, dt=dt)
+    v_safe = -b * dt + math.sqrt((b * dt) ** 2 + 2 * b * 10.0)  # v dt + v^2 / 2b = 10 m: 7.5 m/s
+    assert float(out[0, 0]) == pytest.approx(v_safe * dt) and v_safe * dt + v_safe**2 / (2 * b) == pytest.approx(10)
+    assert torch.equal(out[1:], action[1:])  # a leader as fast, or far away: nothing to brake for
+    assert torch.equal(cap_to_gap(action, gap, lead_dx, apply, min_gap=2.0), action)  # without brake: the last moment
+    # stepping it closer: the allowed speed falls smoothly to 0 at the gap, never below the plain cap's behaviour
+    gaps = torch.linspace(22.0, 2.0, 21)
+    caps = cap_to_gap(torch.tensor([[5.0, 0.0, 0.0, 0.0]]).expand(21, 4), gaps, torch.zeros(21),
+                      torch.ones(21, dtype=torch.bool), min_gap=2.0, brake=b, dt=dt)[:, 0]
+    assert bool((caps[1:] <= caps[:-1]).all()) and float(caps[-1]) == 0.0
+
+
+def test_gap_brake_is_a_sampling_default_of_the_checkpoint_and_an_override():
+    from niva.model.config import SAMPLING_FIELDS, NivaConfig
+    from niva.model.provenance import config_fingerprint
+    from niva.sim.niva_policy import NivaPolicy
+
+    assert "sample_gap_brake" in SAMPLING_FIELDS
+    cfg = NivaConfig.profile("cpu")
+    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_gap_brake=3.0))
+    assert "sample_gap_brake" not in cfg.hashed_fields()  # older model caches keep their keys
+    model = tiny_model(action_space="kinematic")
+    model.cfg = model.cfg.replace(sample_safety_gap=2.0, sample_gap_brake=3.0)
+    assert NivaPolicy(model=model).options.gap_brake == 3.0
+    assert NivaPolicy(model=model, gap_brake=0.0).options.gap_brake == 0.0
+    assert NivaPolicy(model=model).describe()["gap_brake"] == 3.0
+    assert "gap_brake" not in NivaPolicy(model=model, gap_brake=0.0).describe()  # old rollout folders resume
+
+
+def test_the_sampler_honours_gap_brake():
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(2))
+    opts = SamplerOptions(num_rollouts=3, num_steps=12, noise="fresh", safety_gap=1.0)
+    plain = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    crawl = ClosedLoopSampler(model, dataclasses.replace(opts, gap_brake=0.01)).sample(batch, [1, 2])
+    kin = (model.kinematic_mask(batch.agent_type) & plain.simulated)[:, None, :, None]
+
+    def path_length(res):
+        return float(((res.pose[..., 1:, :2] - res.pose[..., :-1, :2]).norm(dim=-1) * kin).sum())
+
+    # braking at 0.01 m/s^2 allows a crawl behind any leader within 60 m: the same draws cover less ground
+    assert path_length(crawl) < 0.95 * path_length(plain)
+
+
 def test_safety_gap_option_never_closes_a_gap_below_the_minimum_more_than_the_free_model():
     from niva.data.features import nearest_leader
 
