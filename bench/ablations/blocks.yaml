@@ -25,13 +25,17 @@ report:
 profiles:
   quick:
     data: {max_val_scenarios: 4}
-    train: {profile: cpu, max_steps: 150, device: cpu, torch_threads: 1, tensorboard: false}
+    train: {profile: cpu, config: {sample_gap_brake: 0.0},
+            max_steps: 150, device: cpu, torch_threads: 1, tensorboard: false}
     eval: {engine: auto, device: cpu, torch_threads: 1, warmup_scenarios: 0}  # no ms/scenario in this table
   # standard: converged CPU models on this 2-core box, all three jobs in about 2.5 h (README "Ablations").
   # NivaConfig.profile("cpu") - the shipped default's config and schedule (1,600 teacher-forced steps + 300
-  # fine-tuning steps, the max-steps cap) - with the plateau rule: the teacher-forced stage ends early once the
-  # best validation NLL improved by less than 0.2 nats over the last 3 evaluations (600 steps). The shipped
-  # models/niva_cpu.pt is reused for every cell equal to it (seed 0 of the default: it meets the rule at its cap).
+  # fine-tuning steps, the max-steps cap), with the sampling defaults of issue 17 (`train.config` pins the gap
+  # braking rule off, as it was until 2026-12-20, so the tables stay those of the runs that made them) - with the
+  # plateau rule: the teacher-forced stage ends early once the best validation NLL improved by less than 0.2 nats
+  # over the last 3 evaluations (600 steps). That model, committed as models/niva_cpu_ablation.pt (the shipped
+  # file of 2026-12-18, byte for byte), is reused for every cell equal to it (seed 0 of the default: it meets the
+  # rule at its cap).
   # All 64 validation scenarios x 32 rollouts, seeds 0 and 1, two cells side by side (one core each).
   # Keep train/eval/data identical in the three specs: the jobs then share the seed-1 default model and the
   # evaluation of the default cell.
@@ -41,8 +45,10 @@ profiles:
     # memory_probe_steps: the memory curve, each model's training memory on the same batches (4 teacher-forced
     # + 4 fine-tuning steps, fresh processes): CPU peak-RSS rise, and GPU memory where a GPU is present. It is
     # not part of a model's fingerprint, so the models stay shared with the other two jobs.
-    train: {profile: cpu, device: cpu, torch_threads: 1, tensorboard: false, validate: true,
-            plateau_min_delta: 0.2, plateau_evals: 3, reuse_shipped: true, memory_probe_steps: 4}
+    train: {profile: cpu, config: {sample_gap_brake: 0.0},
+            device: cpu, torch_threads: 1, tensorboard: false, validate: true,
+            plateau_min_delta: 0.2, plateau_evals: 3, reuse_checkpoint: models/niva_cpu_ablation.pt,
+            memory_probe_steps: 4}
     eval: {engine: fast, device: cpu, torch_threads: 1, warmup_scenarios: 1}
     schedule: {slots: 2}
     report:

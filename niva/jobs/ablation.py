@@ -104,8 +104,8 @@ def cell_fingerprint(spec: AblationSpec, cell: Cell) -> str:
 
 
 def evaluation_fingerprint(spec: AblationSpec, cell: Cell, model: TrainedModel) -> str:
-    """What decides a cell's evaluation, whichever job asks: the model (and the shipped file's hash, where it is
-    the shipped one), the evaluation data and settings, and the neighbourhood the policy runs with (an eval axis,
+    """What decides a cell's evaluation, whichever job asks: the model (and the committed file's hash, where it is
+    a committed one), the evaluation data and settings, and the neighbourhood the policy runs with (an eval axis,
     else the model's own ``n_map`` / ``n_agent``). Cells of different jobs with the same fingerprint - the
     1-block cell, the 100 % cell and the neighbourhood cell at the model's own N_map x N_agent - share one
     evaluation (``<out>/../_evals/``)."""
@@ -170,13 +170,6 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return value if isinstance(value, dict) else None
 
 
-def _shipped_unchanged(model: dict[str, Any]) -> bool:
-    """False for the record of a model that was the shipped checkpoint when the file has changed since (a new
-    shipped model): its cells and evaluations are then recomputed."""
-    recorded = (model.get("info") or {}).get("file_sha256")
-    return recorded is None or recorded == ablation_models.shipped_sha256()
-
-
 @dataclass
 class _Runner:
     """One job's run: where things go and what has been trained in it (shared by its cells and threads)."""
@@ -206,14 +199,14 @@ class _Runner:
         if stored is None or stored.get("fingerprint") != _digest(model_fingerprint(self.spec, cell)):
             return None
         checkpoint_gone = stored.get("status") == "ok" and not Path(stored.get("checkpoint") or "").is_file()
-        if checkpoint_gone or not _shipped_unchanged(stored):
+        if checkpoint_gone or not ablation_models.file_unchanged(stored):
             return None
         fields = {f.name for f in dataclasses.fields(TrainedModel)}
         return TrainedModel(**{k: v for k, v in stored.items() if k in fields})
 
     def model(self, cell: Cell) -> tuple[str, TrainedModel, bool, float]:
-        """(model key, model, loaded from the cache?, seconds): cached, else the shipped checkpoint where the cell
-        equals it (``train.reuse_shipped``), else trained; then completed with its training record and, when the
+        """(model key, model, loaded from the cache?, seconds): cached, else the committed checkpoint where the cell
+        equals it (``train.reuse_checkpoint``), else trained; then completed with its training record and, when the
         spec asks, its memory probe."""
         t0 = time.perf_counter()
         spec, key = self.spec, model_key(self.spec, cell)
@@ -224,7 +217,7 @@ class _Runner:
             if self.force:
                 shutil.rmtree(model_dir, ignore_errors=True)  # the trainer resumes from last.pt otherwise
             model_dir.mkdir(parents=True, exist_ok=True)
-            model = ablation_models.shipped_model(spec, cell) if spec.train.reuse_shipped else None
+            model = ablation_models.reused_model(spec, cell) if spec.train.reuse_checkpoint else None
             if model is None:
                 model = self.stages.train(spec, cell, self.data, model_dir)
             model = ablation_models.with_training_record(spec, cell, model)
@@ -316,7 +309,7 @@ def _training_cost(spec: AblationSpec, cell: Cell) -> float:
 def _run_side_by_side(runner: _Runner, todo: list[Cell], slots: int, on_record: Callable[[dict[str, Any]], None]
                       ) -> None:
     """The cells on ``slots`` slots (``niva.jobs.ablation_schedule``): one task per distinct model (the longest
-    training first; cached and shipped models first of all, they take no time), one per cell evaluation after
+    training first; cached and committed models first of all, they take no time), one per cell evaluation after
     its model."""
     spec = runner.spec
     first: dict[str, Cell] = {}
@@ -325,7 +318,7 @@ def _run_side_by_side(runner: _Runner, todo: list[Cell], slots: int, on_record: 
     tasks: list[Task] = []
     for key, cell in first.items():
         instant = runner.cached_model(cell) is not None or (
-            spec.train.reuse_shipped and ablation_models.shipped_mismatch(spec, cell) is None)
+            spec.train.reuse_checkpoint and ablation_models.reuse_mismatch(spec, cell) is None)
         tasks.append(Task(f"model:{key}", lambda _, c=cell: runner.model(c),
                           priority=float("inf") if instant else 1.0 + _training_cost(spec, cell)))
     charged: set[str] = set()
@@ -364,7 +357,7 @@ def run_job(spec: AblationSpec, out_dir: str | Path, *, stages: Stages | None = 
     for cell in plan:
         existing = None if force else read_cell(cells_dir / f"{cell.key}.json")
         if existing is not None and existing.get("fingerprint") == cell_fingerprint(spec, cell) \
-                and _shipped_unchanged(existing.get("train") or {}):
+                and ablation_models.file_unchanged(existing.get("train") or {}):
             records[cell.key] = existing
         else:
             if existing is not None:
@@ -414,5 +407,5 @@ def finished_cells(spec: AblationSpec, out_dir: str | Path) -> Iterator[tuple[Ce
     for cell in plan_cells(spec):
         record = read_cell(cells_dir / f"{cell.key}.json")
         ok = record is not None and record.get("fingerprint") == cell_fingerprint(spec, cell) \
-            and _shipped_unchanged(record.get("train") or {})
+            and ablation_models.file_unchanged(record.get("train") or {})
         yield cell, record if ok else None

@@ -2,7 +2,7 @@
 
 Why not only the training run's own figure (``TrainedModel.peak_train_memory_mb``): that is a maximum over every
 batch of a run - runs of different lengths see different batches - on whatever device it trained, and a model
-reused from the shipped checkpoint was never trained here. The probe gives every cell of a job the same batches
+reused from a committed checkpoint was never trained here. The probe gives every cell of a job the same batches
 (the first ``steps`` of the seed's data order, teacher-forced, then as many closed-loop fine-tuning steps when the
 config fine-tunes: both kinds of step, since fine-tuning rolls the model out and holds more activations) and
 measures them with the trainer's own ``niva.memory.PeakMemory``: on CPU the peak-RSS rise of a step above the RSS

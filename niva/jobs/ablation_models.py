@@ -1,13 +1,14 @@
 """Where a cell's model comes from besides training it, and what its record keeps about how it was trained.
 
-Why: the reference row of every standard-profile table is the shipped default model (``models/niva_cpu.pt``,
-about 40 minutes of CPU training), and retraining it for each job would be most of the budget and give a model
-that differs only by the machine. :func:`shipped_model` hands it out for a cell whose model *is* it - decided by
-the recorded facts, not by name: the cell's resolved ``NivaConfig`` has the checkpoint's config fingerprint
+Why: the reference row of every standard-profile table is a committed model (``train.reuse_checkpoint``: the
+ablations' default, ``models/niva_cpu_ablation.pt``, about 40 minutes of CPU training, the shipped default until
+2026-12-20), and retraining it for each job would be most of the budget and give a model that differs only by the
+machine. :func:`reused_model` hands it out for a cell whose model *is* it - decided by the recorded facts, not by
+name: the cell's resolved ``NivaConfig`` has the checkpoint's config fingerprint
 (``niva.model.provenance.config_fingerprint``) and its sampling, neighbourhood and validation settings, the same
 data ratio, the same synthetic data (fingerprint of its manifest), the same training device, and - where the spec
 has a convergence rule - the rule applied to the checkpoint's own validation history would not have ended its
-teacher-forced stage before it did. :func:`shipped_mismatch` says which fact differs.
+teacher-forced stage before it did. :func:`reuse_mismatch` says which fact differs.
 
 :func:`with_training_record` adds the validation curve (validation NLL by step, from the checkpoint's history) and
 where the teacher-forced stage ended and why (``niva.model.early_stop.stop_reason``) to a model's record, for the
@@ -29,7 +30,6 @@ from niva.jobs.ablation_spec import AblationSpec
 from niva.jobs.ablation_stages import default_cache_dir, niva_config_for
 from niva.jobs.ablation_types import Cell, DataSet, TrainedModel
 from niva.model.early_stop import pretrain_end, stop_reason
-from niva.model.provenance import SHIPPED_CHECKPOINT
 
 log = logging.getLogger(__name__)
 
@@ -46,36 +46,50 @@ def file_sha256(path: str) -> str | None:
         return None
 
 
-def shipped_sha256() -> str | None:
-    """The shipped checkpoint's file hash (None when the checkout has none): a cell that used it is valid only
-    while the file is the same."""
-    return file_sha256(str(SHIPPED_CHECKPOINT))
+REPO = Path(__file__).resolve().parents[2]
 
 
-def shipped_mismatch(spec: AblationSpec, cell: Cell, checkpoint: Path = SHIPPED_CHECKPOINT) -> str | None:
-    """Why ``cell``'s model is not the shipped checkpoint; None when it is."""
+def reuse_path(spec: AblationSpec) -> Path | None:
+    """The spec's committed checkpoint (``train.reuse_checkpoint``, relative to the repository), None if unset."""
+    name = spec.train.reuse_checkpoint
+    return None if name is None else (REPO / name if not Path(name).is_absolute() else Path(name))
+
+
+def file_unchanged(model: dict[str, Any]) -> bool:
+    """False for the record of a model that was a committed file when that file has changed since (a new
+    committed model): its cells and evaluations are then recomputed. Trained models record no file hash."""
+    recorded = (model.get("info") or {}).get("file_sha256")
+    return recorded is None or recorded == file_sha256(str(model.get("checkpoint") or ""))
+
+
+def reuse_mismatch(spec: AblationSpec, cell: Cell) -> str | None:
+    """Why ``cell``'s model is not the spec's committed checkpoint; None when it is."""
     from niva.model.checkpoint import read_state
     from niva.model.config import SAMPLING_FIELDS, NivaConfig
     from niva.model.provenance import config_fingerprint, data_fingerprint
 
+    checkpoint = reuse_path(spec)
+    if checkpoint is None:
+        return "the spec names no checkpoint to reuse (train.reuse_checkpoint)"
     if spec.train.launcher:
         return "trained through a launcher"
     if spec.data.source != "synth":
-        return "the shipped checkpoint was trained on the synthetic data only"
+        return "the committed checkpoint was trained on the synthetic data only"
     if not Path(checkpoint).is_file():
         return f"{checkpoint} is not in this checkout"
     state = read_state(checkpoint)
     prov = dict(state.get("provenance") or {})
-    cfg, shipped = niva_config_for(spec, cell), NivaConfig.from_dict(state["config"])
-    if config_fingerprint(cfg) != config_fingerprint(shipped):
-        differ = sorted(k for k, v in cfg.to_dict().items() if shipped.to_dict().get(k) != v)
+    cfg, committed = niva_config_for(spec, cell), NivaConfig.from_dict(state["config"])
+    if config_fingerprint(cfg) != config_fingerprint(committed):
+        differ = sorted(k for k, v in cfg.to_dict().items() if committed.to_dict().get(k) != v)
         return f"another model config (differs in {', '.join(differ[:6])})"
-    differ = [k for k in sorted(SAMPLING_FIELDS) + list(COMPARED_RUN_FIELDS) if getattr(cfg, k) != getattr(shipped, k)]
+    differ = [k for k in sorted(SAMPLING_FIELDS) + list(COMPARED_RUN_FIELDS)
+              if getattr(cfg, k) != getattr(committed, k)]
     if differ:
         return f"other sampling / validation settings ({', '.join(differ)})"
     ratio = float(cell.values("train").get("data_ratio", 1.0))
     if ratio != float(state.get("data_ratio", 1.0)):
-        return f"data ratio {ratio:g}, the shipped model's is {state.get('data_ratio')}"
+        return f"data ratio {ratio:g}, the committed model's is {state.get('data_ratio')}"
     recorded = (prov.get("data") or {}).get("sha256")
     current = data_fingerprint(spec.data.synth_dir).get("sha256")
     if recorded is None or recorded != current:
@@ -93,11 +107,13 @@ def shipped_mismatch(spec: AblationSpec, cell: Cell, checkpoint: Path = SHIPPED_
     return None
 
 
-def shipped_model(spec: AblationSpec, cell: Cell, checkpoint: Path = SHIPPED_CHECKPOINT) -> TrainedModel | None:
-    """The shipped checkpoint as this cell's model when :func:`shipped_mismatch` finds no difference, else None."""
+def reused_model(spec: AblationSpec, cell: Cell) -> TrainedModel | None:
+    """The spec's committed checkpoint as this cell's model when :func:`reuse_mismatch` finds no difference, else
+    None."""
     from niva.model.checkpoint import read_state
 
-    why = shipped_mismatch(spec, cell, checkpoint)
+    checkpoint = reuse_path(spec)
+    why = reuse_mismatch(spec, cell)
     if why is not None:
         log.debug("cell %s does not reuse %s: %s", cell.key, checkpoint, why)
         return None
@@ -107,13 +123,13 @@ def shipped_model(spec: AblationSpec, cell: Cell, checkpoint: Path = SHIPPED_CHE
         checkpoint=str(checkpoint),
         num_parameters=int(state.get("num_parameters") or 0),
         peak_train_memory_mb=None,
-        memory_measure="not measured here (the shipped checkpoint)",
+        memory_measure="not measured here (a committed checkpoint)",
         train_wall_s=float(prov.get("wall_s") or 0.0),
-        info={"source": "shipped", "file_sha256": file_sha256(str(checkpoint)), "steps": state.get("step"),
+        info={"source": "committed", "file_sha256": file_sha256(str(checkpoint)), "steps": state.get("step"),
               "num_train_scenarios": state.get("num_train_scenarios"), "data_ratio": state.get("data_ratio"),
               "device": prov.get("device"), "val_final": prov.get("val_final"), "trained_by": prov.get("command"),
               "git_commit": prov.get("git_commit"), "config_fingerprint": prov.get("config_fingerprint"),
-              "train_wall_s_from": "the shipped checkpoint's provenance (trained elsewhere)"},
+              "train_wall_s_from": "the committed checkpoint's provenance (trained elsewhere)"},
     )
 
 

@@ -113,10 +113,10 @@ class TrainSpec:
     # What a data ratio < 1 keeps equal: "epochs" (the paper's setup: a smaller subset gets proportionally fewer
     # steps) or "steps" (every ratio the same optimiser budget). See niva.jobs.ablation_budget.
     ratio_budget: str = _checked("epochs", choices=RATIO_BUDGETS)
-    # Use the shipped default checkpoint (models/niva_cpu.pt) for a cell whose model equals it (same config
-    # fingerprint, data, ratio, device, and a plateau rule that would not have stopped it earlier) instead of
-    # training it again: niva.jobs.ablation_models.shipped_model.
-    reuse_shipped: bool = False
+    # A committed checkpoint (a path relative to the repository, e.g. models/niva_cpu_ablation.pt) used for a cell
+    # whose model equals it (same config fingerprint, data, ratio, device, and a plateau rule that would not have
+    # stopped it earlier) instead of training it again: niva.jobs.ablation_models.reused_model. None: train all.
+    reuse_checkpoint: str | None = None
     # Measure each model's training memory on a fixed set of batches (this many teacher-forced and as many
     # fine-tuning steps, in a fresh process): CPU peak RSS, and GPU memory where a GPU is present.
     memory_probe_steps: int | None = _checked(None, minimum=1)

@@ -190,9 +190,12 @@ def test_standard_profile_is_valid_and_measures_enough(job):
     spec = load_spec(SPECS / f"{job}.yaml", profile="standard")
     assert spec.data.source == "synth" and spec.data.max_val_scenarios is None  # all 64 validation scenarios
     assert spec.eval.rollouts == 32 and len(spec.seeds) >= 2
-    assert spec.train.profile == "cpu" and spec.train.validate and spec.train.reuse_shipped
+    assert spec.train.profile == "cpu" and spec.train.validate
+    assert spec.train.reuse_checkpoint == "models/niva_cpu_ablation.pt"
     assert spec.train.plateau_rule() == PlateauRule(min_delta=0.2, evals=3)
-    assert spec.train.max_steps is None  # the cap is the CPU profile's own schedule: the shipped model's
+    assert spec.train.max_steps is None  # the cap is the CPU profile's own teacher-forced schedule
+    # the ablations' sampling defaults, pinned: the committed ablation default's (the shipped file until 2026-12-20)
+    assert spec.train.config == {"sample_gap_brake": 0.0}
     assert spec.schedule.slots == 2 and spec.report.compare == ("realism_meta_metric", "min_ade")
     assert spec.train.ratio_budget == "epochs"  # the paper's setup
 
