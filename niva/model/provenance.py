@@ -89,6 +89,32 @@ def export(checkpoint: str | os.PathLike, target: str | os.PathLike) -> Path:
     return target
 
 
+def set_sampling_defaults(checkpoint: str | os.PathLike, changes: dict[str, Any], why: str, date: str) -> Path:
+    """Rewrite an exported checkpoint's sampling defaults in place (weights, steps and history unchanged) and record
+    each change in its provenance (``sampling_changes``: date, field, value, why), the file hash renewed.
+
+    Why: a sampling rule that becomes a default of the CPU profile after a model was trained changes nothing the
+    training computed (sampling fields never enter it, nor the config fingerprint), so the shipped file takes it
+    without a retraining; ``make train`` then writes the same defaults into a fresh checkpoint itself. Only
+    :data:`niva.model.config.SAMPLING_FIELDS` may change."""
+    other = sorted(set(changes) - SAMPLING_FIELDS)
+    if other:
+        raise ValueError(f"{checkpoint}: only sampling fields can change without retraining, not {', '.join(other)}")
+    state = read_state(checkpoint)
+    cfg = NivaConfig.from_dict(state["config"]).replace(**changes)
+    prov = dict(state.get("provenance") or {})
+    prov["sampling_changes"] = list(prov.get("sampling_changes") or []) + [
+        {"date": date, "field": k, "value": v, "why": why} for k, v in changes.items()]
+    prov["config"] = cfg.to_dict()
+    state = {**state, "config": cfg.to_dict(), "provenance": prov}
+    target = Path(checkpoint)
+    atomic_write_with(target, lambda tmp: torch.save(state, tmp))
+    prov = {**prov, "validation_history": state.get("history", []), "num_parameters": state.get("num_parameters"),
+            "file_sha256": hashlib.sha256(target.read_bytes()).hexdigest()}
+    atomic_write_text(provenance_path(target), json.dumps(prov, indent=1, default=str) + "\n")
+    return target
+
+
 def provenance_path(checkpoint: str | os.PathLike) -> Path:
     p = Path(checkpoint)
     return p.with_name(p.stem + ".provenance.json")

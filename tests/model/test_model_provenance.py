@@ -17,6 +17,7 @@ from niva.model.provenance import (
     data_fingerprint,
     export,
     provenance_path,
+    set_sampling_defaults,
 )
 from niva.model.train import train
 
@@ -51,6 +52,31 @@ def test_training_records_provenance_and_export_keeps_it(tmp_path):
         check_fits(target, womd)
     with pytest.raises(CheckpointMismatch, match="another 'cpu' config"):
         check_fits(target, data, profile="cpu")
+
+
+def test_a_sampling_default_changes_in_place_with_the_weights_and_the_fit_kept(tmp_path):
+    import hashlib
+
+    data = _synth_dir(tmp_path / "synth")
+    cfg = tiny_config(max_steps=2, eval_every=1000, checkpoint_every=1000)
+    res = train(cfg, train_cache=scenes(), out_dir=tmp_path / "run", progress=False, tensorboard=False,
+                provenance={"command": "niva train test", "data": data_fingerprint(data)})
+    target = export(res.checkpoint_path, tmp_path / "models" / "m.pt")
+    before = torch.load(target, weights_only=False)
+    set_sampling_defaults(target, {"sample_gap_brake": 3.0}, why="a new rule", date="2026-12-20")
+    after = torch.load(target, weights_only=False)
+    assert after["config"]["sample_gap_brake"] == 3.0 and before["config"].get("sample_gap_brake", 0.0) == 0.0
+    assert all(torch.equal(before["model"][k], after["model"][k]) for k in before["model"])
+    assert after["step"] == before["step"] and after["history"] == before["history"]
+    prov = json.loads(provenance_path(target).read_text())
+    assert prov["sampling_changes"][-1] == {"date": "2026-12-20", "field": "sample_gap_brake", "value": 3.0,
+                                            "why": "a new rule"}
+    assert prov["config"]["sample_gap_brake"] == 3.0 and prov["command"] == "niva train test"
+    assert prov["file_sha256"] == hashlib.sha256(target.read_bytes()).hexdigest()
+    _, loaded = load_checkpoint(target)
+    assert loaded.sample_gap_brake == 3.0 and check_fits(target, data)["steps"] == 2  # the same model still fits
+    with pytest.raises(ValueError, match="only sampling fields.*not d_model"):
+        set_sampling_defaults(target, {"d_model": 64}, why="no", date="2026-12-20")
 
 
 def test_a_killed_and_resumed_run_reports_the_wall_time_of_every_session(tmp_path, monkeypatch):
