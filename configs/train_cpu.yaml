@@ -7,6 +7,7 @@ leader_features: true
 lane_features: true
 sample_noise: fresh
 sample_safety_gap: 2.0
+sample_gap_brake: 3.0
 sample_road_guard: true
 sample_rest_speed: 0.3
 finetune_steps: 300

@@ -276,8 +276,8 @@ def _yaml_fields(path: str | Path) -> dict[str, Any]:
 # The CPU profile (`make train`, the shipped models/niva_cpu.pt): a narrower model trained for about an hour on 2
 # cores, with the levers that made it a simulator on the synthetic benchmark (README "NIVA as a simulator"): the
 # kinematic action space, the conditional intention prior, leader and lane features, closed-loop fine-tuning, fresh
-# sampling noise, the 2 m safety gap, the road-keeping rule and the pedestrian rest rule at sampling time. `paper`
-# keeps the paper's choices.
+# sampling noise, the 2 m safety gap with braking in time (3 m/s^2), the road-keeping rule and the pedestrian rest
+# rule at sampling time. `paper` keeps the paper's choices.
 CPU_PROFILE: dict[str, Any] = dict(
     action_space="kinematic",
     intention_prior="conditional",
@@ -285,6 +285,7 @@ CPU_PROFILE: dict[str, Any] = dict(
     lane_features=True,
     sample_noise="fresh",
     sample_safety_gap=2.0,
+    sample_gap_brake=3.0,
     sample_road_guard=True,
     sample_rest_speed=0.3,
     finetune_steps=300,

@@ -325,7 +325,7 @@ def test_gap_brake_is_a_sampling_default_of_the_checkpoint_and_an_override():
     assert "sample_gap_brake" in SAMPLING_FIELDS
     cfg = NivaConfig.profile("cpu")
     assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_gap_brake=3.0))
-    assert "sample_gap_brake" not in cfg.hashed_fields()  # older model caches keep their keys
+    assert "sample_gap_brake" not in cfg.replace(sample_gap_brake=0.0).hashed_fields()  # older caches keep keys
     model = tiny_model(action_space="kinematic")
     model.cfg = model.cfg.replace(sample_safety_gap=2.0, sample_gap_brake=3.0)
     assert NivaPolicy(model=model).options.gap_brake == 3.0
