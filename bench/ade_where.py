@@ -17,7 +17,6 @@ zero error included, so its numbers are about 80/91 of these.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import math
 import sys
@@ -58,23 +57,14 @@ def total_turn(heading: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 def main() -> int:
+    from bench.where_common import parse_where_args, scenario_batches
     from niva.wosac.diagnose import TYPE_NAMES
-    from niva.wosac.fast.batch import collate
-    from niva.wosac.fast.prepare import prepare
-    from niva.wosac.rollout_folder import logged_with_rollouts
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("rollouts", type=Path, help="folder of <scenario_id>.binproto")
-    ap.add_argument("--data", default=str(ROOT / "data/synth/validation/*.tfrecord-*"))
-    ap.add_argument("--max", type=int, default=64, help="scenarios")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
+    args = parse_where_args(__doc__)
     rows: dict[str, list] = collections.defaultdict(list)  # per type: (joint ade, along, cross, own-best ...)
     vehicles = []  # (turn, log speed, joint ade, joint along, joint cross, own best ade)
     scenes = []  # (agents, joint minADE, mean of per-agent minADE)
-    for scenario, scenario_rollouts in logged_with_rollouts(args.data, args.rollouts, args.max):
-        prepared = prepare(scenario, scenario_rollouts)
-        b = collate([prepared])
+    for _, prepared, b in scenario_batches(args):
         E = prepared.n_eval
         xyzh = b.xyzh[0, :, :E].double()  # evaluated agents first
         valid = b.valid[0, 0, :E] & b.eval_mask[0][:, None]

@@ -15,7 +15,6 @@ in the log at that step), or none of these (the model stops by itself).
 
 from __future__ import annotations
 
-import argparse
 import collections
 import math
 import sys
@@ -61,27 +60,18 @@ def _at_stop_line(pose: torch.Tensor, signals, t: int) -> str | None:
 
 
 def main() -> int:
+    from bench.where_common import parse_where_args, scenario_batches
     from niva.data.features import nearest_leader
     from niva.data.scenario import scenario_from_proto
     from niva.wosac.diagnose import STALLED, STILL_MOVING, TYPE_NAMES
-    from niva.wosac.fast.batch import collate
-    from niva.wosac.fast.prepare import prepare
     from niva.wosac.fast.scoring import compute_features
-    from niva.wosac.rollout_folder import logged_with_rollouts
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("rollouts", type=Path, help="folder of <scenario_id>.binproto")
-    ap.add_argument("--data", default=str(ROOT / "data/synth/validation/*.tfrecord-*"))
-    ap.add_argument("--max", type=int, default=64, help="scenarios")
-    ap.add_argument("--gap", type=float, default=2.0, help="the rule's bumper gap, m")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
+    args = parse_where_args(__doc__, lambda ap: ap.add_argument("--gap", type=float, default=2.0,
+                                                                help="the rule's bumper gap, m"))
     held = collections.Counter()
     stuck_why = collections.Counter()
     rollouts: dict[str, list] = collections.defaultdict(list)  # (log speed, sim speed, ever held, stuck at end)
-    for scenario, scenario_rollouts in logged_with_rollouts(args.data, args.rollouts, args.max):
-        prepared = prepare(scenario, scenario_rollouts)
-        b = collate([prepared])
+    for scenario, prepared, b in scenario_batches(args):
         type_of = {t.id: t.object_type for t in scenario.tracks}
         kinds = torch.tensor([type_of[int(i)] for i in prepared.object_id])  # evaluated objects first
         pose = b.xyzh[0].double()  # [A, N, 91, 4]: x, y, z, heading

@@ -10,7 +10,6 @@ a simulator").
 
 from __future__ import annotations
 
-import argparse
 import collections
 import sys
 from pathlib import Path
@@ -19,25 +18,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 
 def main() -> int:
+    from bench.where_common import parse_where_args, scenario_batches
     from niva.wosac.diagnose import TYPE_NAMES
-    from niva.wosac.fast.batch import collate
-    from niva.wosac.fast.prepare import prepare
     from niva.wosac.fast.scoring import compute_features
-    from niva.wosac.rollout_folder import logged_with_rollouts
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("rollouts", type=Path, help="folder of <scenario_id>.binproto")
-    ap.add_argument("--data", default=str(ROOT / "data/synth/validation/*.tfrecord-*"))
-    ap.add_argument("--max", type=int, default=64, help="scenarios")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
+    args = parse_where_args(__doc__)
     stats: dict[str, dict[str, list]] = collections.defaultdict(lambda: collections.defaultdict(list))
-    for scenario, scenario_rollouts in logged_with_rollouts(args.data, args.rollouts, args.max):
-        batch = collate([prepare(scenario, scenario_rollouts)])
+    for _, _, batch in scenario_batches(args):
         f = compute_features(batch)
         dist, valid = f.distance_to_road_edge[0], f.valid[0]  # [samples (0 = log), evaluated, 80]
         off = (dist > 0) & valid
