@@ -50,9 +50,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def reuse_path(spec: AblationSpec) -> Path | None:
-    """The spec's committed checkpoint (``train.reuse_checkpoint``, relative to the repository), None if unset."""
+    """The spec's committed checkpoint (``train.reuse_checkpoint``: relative to the repository, or absolute), None
+    if unset."""
     name = spec.train.reuse_checkpoint
-    return None if name is None else (REPO / name if not Path(name).is_absolute() else Path(name))
+    return None if name is None else REPO / name  # an absolute name replaces REPO
 
 
 def file_unchanged(model: dict[str, Any]) -> bool:
