@@ -80,11 +80,16 @@ def export(checkpoint: str | os.PathLike, target: str | os.PathLike) -> Path:
                                   "val_initial", "data_ratio", "num_train_scenarios") if k in state}
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_with(target, lambda tmp: torch.save(keep, tmp))
-    prov = dict(keep.get("provenance") or {})
-    prov["validation_history"] = keep.get("history", [])
-    prov["num_parameters"] = keep.get("num_parameters")
-    prov["file_sha256"] = hashlib.sha256(target.read_bytes()).hexdigest()
+    return _write_exported(keep, target)
+
+
+def _write_exported(state: dict[str, Any], target: Path) -> Path:
+    """``state`` saved at ``target`` and its provenance beside it, with what the file itself adds: the validation
+    history, the parameter count and the file's hash (what ``export`` and ``set_sampling_defaults`` write)."""
+    atomic_write_with(target, lambda tmp: torch.save(state, tmp))
+    prov = {**(state.get("provenance") or {}), "validation_history": state.get("history", []),
+            "num_parameters": state.get("num_parameters"),
+            "file_sha256": hashlib.sha256(target.read_bytes()).hexdigest()}
     atomic_write_text(provenance_path(target), json.dumps(prov, indent=1, default=str) + "\n")
     return target
 
@@ -106,13 +111,7 @@ def set_sampling_defaults(checkpoint: str | os.PathLike, changes: dict[str, Any]
     prov["sampling_changes"] = list(prov.get("sampling_changes") or []) + [
         {"date": date, "field": k, "value": v, "why": why} for k, v in changes.items()]
     prov["config"] = cfg.to_dict()
-    state = {**state, "config": cfg.to_dict(), "provenance": prov}
-    target = Path(checkpoint)
-    atomic_write_with(target, lambda tmp: torch.save(state, tmp))
-    prov = {**prov, "validation_history": state.get("history", []), "num_parameters": state.get("num_parameters"),
-            "file_sha256": hashlib.sha256(target.read_bytes()).hexdigest()}
-    atomic_write_text(provenance_path(target), json.dumps(prov, indent=1, default=str) + "\n")
-    return target
+    return _write_exported({**state, "config": cfg.to_dict(), "provenance": prov}, Path(checkpoint))
 
 
 def provenance_path(checkpoint: str | os.PathLike) -> Path:
