@@ -58,6 +58,7 @@ def total_turn(heading: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 def main() -> int:
     from bench.where_common import parse_where_args, scenario_batches
+    from niva.sim.control_stats import spearman
     from niva.wosac.diagnose import TYPE_NAMES
 
     args = parse_where_args(__doc__)
@@ -93,7 +94,7 @@ def main() -> int:
     sc = np.array(scenes)
     print(f"{len(sc)} scenarios: joint minADE {sc[:, 1].mean():.2f} m, mean of the per-agent minADE "
           f"{sc[:, 2].mean():.2f} m (the joint choice costs {sc[:, 1].mean() - sc[:, 2].mean():.2f} m); "
-          f"Spearman(agents, joint minADE) {_spearman(sc[:, 0], sc[:, 1]):.2f} (future steps only; the official "
+          f"Spearman(agents, joint minADE) {spearman(sc[:, 0], sc[:, 1]):.2f} (future steps only; the official "
           f"minADE averages over all 91 steps: about {sc[:, 1].mean() * 80 / 91:.2f})")
     print("type        agents | joint best rollout: ADE  along  cross | the agent's own best: ADE  along  cross")
     for kind in ("vehicle", "cyclist", "pedestrian"):
@@ -115,10 +116,6 @@ def main() -> int:
                       f"own best {g[5]:5.2f}")
     return 0
 
-
-def _spearman(a: np.ndarray, b: np.ndarray) -> float:
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
-    return float(np.corrcoef(ra, rb)[0, 1]) if len(a) > 2 else float("nan")
 
 
 if __name__ == "__main__":
