@@ -10,7 +10,7 @@ sample_safety_gap: 2.0
 sample_gap_brake: 3.0
 sample_road_guard: true
 sample_rest_speed: 0.3
-finetune_steps: 300
+finetune_steps: 900
 finetune_candidates: 8
 finetune_lr: 0.0002
 d_model: 32
