@@ -7,3 +7,5 @@ intention_reset_every: 100
 style_free_bits: 2.0
 estep_goal_weight: 20.0
 goal_means: anchored
+# trained with the CPU profile of the time: 300 closed-loop fine-tuning steps (the profile has 900 since 2026-12-20)
+finetune_steps: 300

@@ -194,8 +194,9 @@ def test_standard_profile_is_valid_and_measures_enough(job):
     assert spec.train.reuse_checkpoint == "models/niva_cpu_ablation.pt"
     assert spec.train.plateau_rule() == PlateauRule(min_delta=0.2, evals=3)
     assert spec.train.max_steps is None  # the cap is the CPU profile's own teacher-forced schedule
-    # the ablations' sampling defaults, pinned: the committed ablation default's (the shipped file until 2026-12-20)
-    assert spec.train.config == {"sample_gap_brake": 0.0}
+    # the ablations' sampling defaults and fine-tuning length, pinned: the committed ablation default's (the shipped
+    # file until 2026-12-20), so that a change of the CPU profile does not retrain or re-rank the tables
+    assert spec.train.config == {"sample_gap_brake": 0.0, "finetune_steps": 300}
     assert spec.schedule.slots == 2 and spec.report.compare == ("realism_meta_metric", "min_ade")
     assert spec.train.ratio_budget == "epochs"  # the paper's setup
 
@@ -267,7 +268,7 @@ def test_budget_overrides_translate_between_step_and_epoch_schedules():
 
     cpu, paper = NivaConfig.profile("cpu"), NivaConfig.profile("paper")
     assert budget_overrides(cpu, 1.0, "epochs") == {} and budget_overrides(cpu, 0.1, "steps") == {}
-    assert budget_overrides(cpu, 0.1, "epochs") == {"max_steps": 160, "warmup_steps": 6, "finetune_steps": 30,
+    assert budget_overrides(cpu, 0.1, "epochs") == {"max_steps": 160, "warmup_steps": 6, "finetune_steps": 90,
                                                     "eval_every": 20, "checkpoint_every": 10}
     assert budget_overrides(paper, 0.1, "epochs") == {}  # epoch-based: the trainer already scales the steps
     assert budget_overrides(paper, 0.1, "steps") == {"epochs": 200}
