@@ -40,7 +40,8 @@ def parse_variant(text: str) -> tuple[str, dict]:
     kwargs: dict = {"checkpoint": ckpt}
     for item in filter(None, opts.split(",")):
         k, _, v = item.partition("=")
-        kwargs[k] = float(v) if k in ("noise_scale", "safety_gap", "rest_speed", "gap_brake") else \
+        kwargs[k] = float(v) if k in ("noise_scale", "safety_gap", "rest_speed", "gap_brake",
+                                                      "noise_rho") else \
             (int(v) if k in ("n_map", "n_agent") else v)
     if not name or not ckpt:
         raise SystemExit(f"--variant {text!r}: expected NAME=CHECKPOINT[:key=value,...]")

@@ -56,6 +56,14 @@ def float_at_least(minimum: float, why: str = "") -> Callable[[str], float]:
     return _float_bound(minimum, False, why)
 
 
+def correlation(text: str) -> float:
+    """An ``argparse`` type: a lag-one correlation in [0, 1) (1 would never change the noise: ``--noise fixed``)."""
+    value = float_at_least(0.0)(text)
+    if value >= 1.0:
+        raise argparse.ArgumentTypeError(f"must be < 1 (one noise vector per rollout: --noise fixed), got {text}")
+    return value
+
+
 positive = int_at_least(1)
 non_negative = int_at_least(0)
 non_negative_float = float_at_least(0.0)

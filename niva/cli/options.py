@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from niva.cli.argtypes import bootstrap_count, non_negative, non_negative_float, positive
+from niva.cli.argtypes import bootstrap_count, correlation, non_negative, non_negative_float, positive
 from niva.executor import EXECUTORS, Executor, make_executor
 
 
@@ -50,6 +50,7 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
 _NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
+                 "noise_rho",
                  "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
@@ -64,6 +65,9 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise", choices=("fixed", "fresh"), default=None,
                    help="one noise vector per agent and rollout (fixed, the paper) or a fresh one every step "
                         "(default: the checkpoint's sample_noise)")
+    g.add_argument("--noise-rho", type=correlation, default=None, metavar="RHO",
+                   help="fresh noise: correlate the steps' noise, AR(1) with lag-one correlation RHO in [0, 1) "
+                        "(0 = independent; default: the checkpoint's sample_noise_rho)")
     g.add_argument("--noise-scale", type=float, default=None, metavar="T",
                    help="sampling temperature: the noise is multiplied by T (default: the checkpoint's)")
     g.add_argument("--constraints", choices=("true", "false"), default=None,

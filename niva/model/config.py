@@ -22,14 +22,15 @@ from niva.errors import NivaError
 # The sampling defaults a checkpoint carries: read at sampling time only, so they never change the trained function
 # (a resume may change them; the config fingerprint leaves them out).
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
-                             "sample_road_guard", "sample_rest_speed", "sample_gap_brake"})
+                             "sample_road_guard", "sample_rest_speed", "sample_gap_brake",
+                             "sample_noise_rho"})
 
 
 
 # Fields added after models were trained and cached under a hash of the whole config (the shipped checkpoint's
 # provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
-HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake"})
+HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -101,6 +102,9 @@ class NivaConfig:
     # ---------------------------------------------------------------- sampling (run-time defaults of the checkpoint)
     sample_noise: str = "fixed"  # spec section 7: one nu per agent and rollout (paper) or "fresh" every step [choice]
     sample_temperature: float = 1.0  # [choice] nu is multiplied by this (1 = the model's own distribution)
+    # [choice beyond the paper] fresh noise: lag-one correlation of the steps' nu (AR(1), standard normal at every
+    # step; 0 = independent steps; niva.sim.sampler.ar1_noise).
+    sample_noise_rho: float = 0.0
     # [choice beyond the paper] displacement space only: project each sampled step of a vehicle / cyclist onto the
     # motion constraints of the kinematic space (no slip, bounded curvature, no reversing beyond jitter).
     sample_constraints: bool = False
@@ -170,6 +174,8 @@ class NivaConfig:
             raise ConfigError(f"finetune_target must be 'best' or 'recovery', got {self.finetune_target!r}")
         if self.sample_noise not in ("fixed", "fresh"):
             raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
+        if not 0.0 <= self.sample_noise_rho < 1.0:
+            raise ConfigError(f"sample_noise_rho must be in [0, 1), got {self.sample_noise_rho}")
         if self.estep_goal_weight < 0:
             raise ConfigError(f"estep_goal_weight must be >= 0 (0 = the paper's E-step), got {self.estep_goal_weight}")
         if self.goal_means not in GOAL_MEANS:

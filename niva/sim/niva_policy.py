@@ -57,7 +57,7 @@ class NivaPolicy(Policy):
                  n_agent: int | None = None, device: str | None = "cpu", noise: str | None = None, cached: bool = True,
                  noise_scale: float | None = None, constraints: bool | None = None,
                  safety_gap: float | None = None, road_guard: bool | str | None = None, rest_speed: float | None = None,
-                 gap_brake: float | None = None,
+                 gap_brake: float | None = None, noise_rho: float | None = None,
                  intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
@@ -75,7 +75,8 @@ class NivaPolicy(Policy):
                                       gap_brake=float(cfg.sample_gap_brake if gap_brake is None else gap_brake),
                                       road_guard=cfg.sample_road_guard if road_guard is None else _flag(road_guard),
                                       rest_speed=float(cfg.sample_rest_speed if rest_speed is None else rest_speed),
-                                      noise_scale=float(cfg.sample_temperature if noise_scale is None else noise_scale))
+                                      noise_scale=float(cfg.sample_temperature if noise_scale is None else noise_scale),
+                                      noise_rho=float(cfg.sample_noise_rho if noise_rho is None else noise_rho))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -165,6 +166,8 @@ class NivaPolicy(Policy):
                "n_map": opt.n_map or cfg.n_map, "n_agent": opt.n_agent or cfg.n_agent}
         if opt.gap_brake > 0:  # named only when on: rollout folders written before the option stay resumable
             out["gap_brake"] = opt.gap_brake
+        if opt.noise_rho > 0:  # the same
+            out["noise_rho"] = opt.noise_rho
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}
         if self.aggressiveness:

@@ -57,6 +57,11 @@ class SamplerOptions:
     n_agent: int | None = None
     exact_observations: bool = False  # conditioned steps: emit the observed action instead of the posterior mean
     noise_scale: float = 1.0  # nu is multiplied by this (1 = the model's distribution; 0 = the mean trajectory)
+    # fresh noise only: nu is an AR(1) sequence over the steps with this lag-one correlation (still standard normal
+    # at every step, so each step keeps the model's distribution); 0 = independent steps, towards 1 = the paper's
+    # fixed vector. Why: independent draws of the speed change make a fast-jittering random walk of the speed;
+    # correlated ones make slower, wider speed profiles over the 8 s (see `ar1_noise`).
+    noise_rho: float = 0.0
     # displacement space: project vehicles' / cyclists' sampled steps onto the kinematic motion constraints (no slip,
     # bounded curvature, no reversing beyond jitter; niva.model.actions.kinematic_action). The kinematic action
     # space always has them.
@@ -84,6 +89,8 @@ class SamplerOptions:
             raise ValueError(f"rows_per_call must be >= 1 or None, got {self.rows_per_call}")
         if self.noise not in ("fixed", "fresh"):
             raise ValueError(f"noise must be 'fixed' or 'fresh', got {self.noise!r}")
+        if not 0.0 <= self.noise_rho < 1.0:
+            raise ValueError(f"noise_rho must be in [0, 1), got {self.noise_rho}")
         if self.num_rollouts < 1 or self.num_steps < 1:
             raise ValueError(f"num_rollouts and num_steps must be >= 1, got {self.num_rollouts}, {self.num_steps}")
 
@@ -142,6 +149,18 @@ class Draws:
         return Draws(self.intention[:, r : r + 1], self.style[:, r : r + 1], self.noise[:, r : r + 1])
 
 
+def ar1_noise(nu: torch.Tensor, rho: float) -> torch.Tensor:
+    """Independent standard normals ``nu`` [R, T, ...] turned into an AR(1) sequence along dim 1 with lag-one
+    correlation ``rho``: ``x_0 = nu_0``, ``x_t = rho x_(t-1) + sqrt(1 - rho^2) nu_t``, standard normal at every
+    step (stationary from the first)."""
+    out = torch.empty_like(nu)
+    out[:, 0] = nu[:, 0]
+    c = math.sqrt(1.0 - rho * rho)
+    for t in range(1, nu.shape[1]):
+        out[:, t] = rho * out[:, t - 1] + c * nu[:, t]
+    return out
+
+
 def draw_factors(model, agent_counts: list[int], n_pad: int, seeds: list[int] | np.ndarray, options: SamplerOptions,
                  controls: Controls | None = None, device: torch.device | str = "cpu",
                  log_prior: torch.Tensor | None = None) -> Draws:
@@ -162,6 +181,8 @@ def draw_factors(model, agent_counts: list[int], n_pad: int, seeds: list[int] | 
             z = torch.multinomial(probs, R, replacement=True, generator=g).T[:, :n]
         b = torch.randn(R, n, Sb, generator=g)
         nu = torch.randn(R, n, Da, generator=g) if options.noise == "fixed" else torch.randn(R, T, n, Da, generator=g)
+        if options.noise == "fresh" and options.noise_rho > 0:
+            nu = ar1_noise(nu, options.noise_rho)
         pad = n_pad - n
         zs.append(torch.nn.functional.pad(z, (0, pad)))
         bs.append(torch.nn.functional.pad(b, (0, 0, 0, pad)))

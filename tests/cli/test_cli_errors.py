@@ -89,6 +89,8 @@ def test_missing_checkpoint_is_one_line(tmp_path, capsys):
     ["preprocess", "--data", "x", "--out", "y", "--workers", "0"],
     ["package", "--rollouts", "x", "--out", "y", "--max-shard-mb", "0"],
     ["inspect", "x", "--max-scenarios", "-3"],
+    ["rollout", "--data", "x", "--out", "y", "--noise-rho", "1"],
+    ["rollout", "--data", "x", "--out", "y", "--noise-rho", "-0.1"],
 ])
 def test_impossible_counts_are_refused_at_parse_time(argv, capsys):
     with pytest.raises(SystemExit) as exc:

@@ -91,6 +91,52 @@ def test_fixed_noise_is_one_vector_per_rollout(model, batch):
     assert d.noise.shape == (2, 3, STEPS, 5, 4)
 
 
+def test_correlated_fresh_noise_is_standard_normal_with_the_asked_lag_one_correlation():
+    from niva.sim.sampler import ar1_noise
+
+    nu = torch.randn(4000, 30, 2, generator=torch.Generator().manual_seed(0))
+    x = ar1_noise(nu, 0.8)
+    assert torch.equal(x[:, 0], nu[:, 0])
+    assert abs(float(x.std()) - 1.0) < 0.03 and abs(float(x[:, -1].std()) - 1.0) < 0.04  # stationary marginal
+    lag1 = float((x[:, 1:] * x[:, :-1]).mean())
+    lag5 = float((x[:, 5:] * x[:, :-5]).mean())
+    assert abs(lag1 - 0.8) < 0.02 and abs(lag5 - 0.8 ** 5) < 0.03
+    assert abs(float((nu[:, 1:] * nu[:, :-1]).mean())) < 0.02  # the input was independent
+
+
+def test_noise_rho_changes_only_the_fresh_noise_and_zero_keeps_the_old_draws(model, batch):
+    fresh = dataclasses.replace(OPTS, noise="fresh")
+    d0 = draw_factors(model, [4, 5], 5, [1, 2], fresh)
+    d1 = draw_factors(model, [4, 5], 5, [1, 2], dataclasses.replace(fresh, noise_rho=0.9))
+    assert torch.equal(d0.intention, d1.intention) and torch.equal(d0.style, d1.style)
+    assert torch.equal(d0.noise[:, :, 0], d1.noise[:, :, 0]) and not torch.equal(d0.noise, d1.noise)
+    fixed = dataclasses.replace(OPTS, noise="fixed")
+    assert torch.equal(draw_factors(model, [4, 5], 5, [1, 2], fixed).noise,
+                       draw_factors(model, [4, 5], 5, [1, 2], dataclasses.replace(fixed, noise_rho=0.9)).noise)
+    with pytest.raises(ValueError, match="noise_rho"):
+        SamplerOptions(noise_rho=1.0)
+    smooth = run(model, batch, noise="fresh", noise_rho=0.9)
+    rough = run(model, batch, noise="fresh")
+    assert not torch.allclose(smooth.pose, rough.pose)
+
+
+def test_noise_rho_is_a_sampling_default_of_the_checkpoint_and_an_override():
+    from niva.model.config import SAMPLING_FIELDS, NivaConfig
+    from niva.model.provenance import config_fingerprint
+    from niva.sim.niva_policy import NivaPolicy
+
+    assert "sample_noise_rho" in SAMPLING_FIELDS
+    cfg = NivaConfig.profile("cpu")
+    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_noise_rho=0.5))
+    assert "sample_noise_rho" not in cfg.hashed_fields()  # older caches keep their keys
+    m = tiny_model()
+    m.cfg = m.cfg.replace(sample_noise="fresh", sample_noise_rho=0.5)
+    assert NivaPolicy(model=m).options.noise_rho == 0.5
+    assert NivaPolicy(model=m, noise_rho=0.0).options.noise_rho == 0.0
+    assert NivaPolicy(model=m).describe()["noise_rho"] == 0.5
+    assert "noise_rho" not in NivaPolicy(model=m, noise_rho=0.0).describe()  # old rollout folders resume
+
+
 def test_fixed_intention_and_style_are_honoured(model, batch):
     B, N = batch.agent_mask.shape
     Sb = model.cfg.style_dim
