@@ -41,7 +41,7 @@ def parse_variant(text: str) -> tuple[str, dict]:
     for item in filter(None, opts.split(",")):
         k, _, v = item.partition("=")
         kwargs[k] = float(v) if k in ("noise_scale", "safety_gap", "rest_speed", "gap_brake",
-                                                      "noise_rho") else \
+                                                      "noise_rho", "road_guard_pivot") else \
             (int(v) if k in ("n_map", "n_agent") else v)
     if not name or not ckpt:
         raise SystemExit(f"--variant {text!r}: expected NAME=CHECKPOINT[:key=value,...]")

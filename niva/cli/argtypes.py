@@ -56,6 +56,20 @@ def float_at_least(minimum: float, why: str = "") -> Callable[[str], float]:
     return _float_bound(minimum, False, why)
 
 
+def float_between(low: float, high: float, why: str = "") -> Callable[[str], float]:
+    """An ``argparse`` type: a finite float in ``[low, high]``."""
+    at_least = float_at_least(low, why)
+
+    def parse(text: str) -> float:
+        value = at_least(text)
+        if value > high:
+            raise argparse.ArgumentTypeError(f"must be <= {high}{f' ({why})' if why else ''}, got {text}")
+        return value
+
+    parse.__name__ = f"float in [{low}, {high}]"
+    return parse
+
+
 def correlation(text: str) -> float:
     """An ``argparse`` type: a lag-one correlation in [0, 1) (1 would never change the noise: ``--noise fixed``)."""
     value = float_at_least(0.0)(text)

@@ -8,7 +8,14 @@ from __future__ import annotations
 import argparse
 import os
 
-from niva.cli.argtypes import bootstrap_count, correlation, non_negative, non_negative_float, positive
+from niva.cli.argtypes import (
+    bootstrap_count,
+    correlation,
+    float_between,
+    non_negative,
+    non_negative_float,
+    positive,
+)
 from niva.executor import EXECUTORS, Executor, make_executor
 
 
@@ -50,7 +57,7 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
 _NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
-                 "noise_rho",
+                 "noise_rho", "road_guard_pivot",
                  "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
@@ -82,6 +89,10 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--road-guard", choices=("true", "false"), default=None,
                    help="vehicle/cyclist steps never take the box further off the road (niva.sim.road_guard; "
                         "default: the checkpoint's sample_road_guard)")
+    g.add_argument("--road-guard-pivot", type=float_between(0.0, 0.5, "of the box length"), default=None, metavar="F",
+                   help="with the road guard: let its alternatives hold the heading and turn the box about a point F "
+                        "x its length behind the centre (0.3: a car's rear axle; 0 = the centre only; default: the "
+                        "checkpoint's sample_road_guard_pivot)")
     g.add_argument("--rest-speed", type=non_negative_float, default=None, metavar="V",
                    help="a pedestrian whose expected step is slower than V m/s stands still (0 = off; default: the "
                         "checkpoint's sample_rest_speed)")

@@ -23,14 +23,15 @@ from niva.errors import NivaError
 # (a resume may change them; the config fingerprint leaves them out).
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
                              "sample_road_guard", "sample_rest_speed", "sample_gap_brake",
-                             "sample_noise_rho"})
+                             "sample_noise_rho", "sample_road_guard_pivot"})
 
 
 
 # Fields added after models were trained and cached under a hash of the whole config (the shipped checkpoint's
 # provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
-HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho"})
+HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
+                                  "sample_road_guard_pivot"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -118,6 +119,9 @@ class NivaConfig:
     # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further off the road than it is
     # (niva.sim.road_guard). A rule, not learned: measured as a lever; False = the learned model alone.
     sample_road_guard: bool = False
+    # [choice beyond the paper] with the road guard: its alternatives may also hold the heading and turn the box
+    # about a point this fraction of its length behind the centre (a car's rear axle, 0.3); 0 = about the centre only.
+    sample_road_guard_pivot: float = 0.0
     # [choice beyond the paper] a pedestrian whose expected step is slower than this (m/s) stands still instead of
     # taking the noisy sample (niva.sim.sampler.Sampler._hold_at_rest). A rule: measured as a lever; 0 = off.
     sample_rest_speed: float = 0.0
@@ -174,6 +178,9 @@ class NivaConfig:
             raise ConfigError(f"finetune_target must be 'best' or 'recovery', got {self.finetune_target!r}")
         if self.sample_noise not in ("fixed", "fresh"):
             raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
+        if not 0.0 <= self.sample_road_guard_pivot <= 0.5:
+            raise ConfigError(f"sample_road_guard_pivot must be in [0, 0.5] (of the box length), got "
+                              f"{self.sample_road_guard_pivot}")
         if not 0.0 <= self.sample_noise_rho < 1.0:
             raise ConfigError(f"sample_noise_rho must be in [0, 1), got {self.sample_noise_rho}")
         if self.estep_goal_weight < 0:

@@ -58,6 +58,7 @@ class NivaPolicy(Policy):
                  noise_scale: float | None = None, constraints: bool | None = None,
                  safety_gap: float | None = None, road_guard: bool | str | None = None, rest_speed: float | None = None,
                  gap_brake: float | None = None, noise_rho: float | None = None,
+                 road_guard_pivot: float | None = None,
                  intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
@@ -76,7 +77,9 @@ class NivaPolicy(Policy):
                                       road_guard=cfg.sample_road_guard if road_guard is None else _flag(road_guard),
                                       rest_speed=float(cfg.sample_rest_speed if rest_speed is None else rest_speed),
                                       noise_scale=float(cfg.sample_temperature if noise_scale is None else noise_scale),
-                                      noise_rho=float(cfg.sample_noise_rho if noise_rho is None else noise_rho))
+                                      noise_rho=float(cfg.sample_noise_rho if noise_rho is None else noise_rho),
+                                      road_guard_pivot=float(cfg.sample_road_guard_pivot if road_guard_pivot is None
+                                                             else road_guard_pivot))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -168,6 +171,8 @@ class NivaPolicy(Policy):
             out["gap_brake"] = opt.gap_brake
         if opt.noise_rho > 0:  # the same
             out["noise_rho"] = opt.noise_rho
+        if opt.road_guard and opt.road_guard_pivot > 0:  # the same
+            out["road_guard_pivot"] = opt.road_guard_pivot
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}
         if self.aggressiveness:

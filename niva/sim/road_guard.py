@@ -11,7 +11,13 @@ to the road edges (negative = on the road; WOMD road edges have the road on thei
 ``distance_to_road_edge``) is computed for the sampled step. Where it exceeds ``max(distance now, 0)``
 the step is replaced by the cheapest of a small grid of alternatives (heading change nudged by up to 0.25 rad, then
 the step shortened, then standing still) that keeps the box no further off the road than it is; if none does, by
-the one that leaves it least far off. Road edges are the whole map's road-edge polylines where the caller hands
+the one that leaves it least far off. With ``pivot`` > 0 the grid also holds the heading unchanged (a step parallel
+to the way it points) and every alternative once more with the box turning about a point ``pivot`` x its length
+behind its centre (a car's rear axle, about 0.3) instead of about the centre. Why: a box pivoting about its centre
+swings its rear corner out by half its length times the turn, so a car touching an edge could neither steer away
+from it (rear corner off) nor towards it (front corner off): measured, it stood still there for the rest of the
+rollout (15 % of the vehicle rollouts that stall where the log drives first stop at a road edge, in their lane).
+Road edges are the whole map's road-edge polylines where the caller hands
 them (``NivaPolicy`` does, :func:`scene_edge_segments`), else the scene's road-edge map tokens (the nearest
 ``max_map_tokens``); the distance is a 2D check, not the metric: ``niva.wosac.fast.map_features.distance_to_road_edge``
 is the exact port of the official feature (z-aware segment choice, the full map), a layer above and 50x the work
@@ -198,18 +204,24 @@ def nearest_segments(points: torch.Tensor, segs: EdgeSegments, k: int) -> EdgeSe
     return EdgeSegments(*(x[rows, idx].flatten(0, 1) for x in segs))
 
 
-def _with_step(action: torch.Tensor, dh: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Actions [...,4] with heading change ``dh`` and the longitudinal step scaled (no-slip ``dy`` recomputed)."""
+def _with_step(action: torch.Tensor, dh: torch.Tensor, scale: torch.Tensor,
+               pivot: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """Actions [...,4] with heading change ``dh`` and the longitudinal step scaled (no-slip ``dy`` recomputed);
+    ``pivot`` (m behind the centre, broadcast): the box turns about that point, which moves its centre sideways by
+    ``pivot sin(dh)`` (and back by ``pivot (1 - cos dh)``)."""
     dx = action[..., 0] * scale
     dx, dh = torch.broadcast_tensors(dx, dh)
-    return torch.stack([dx, dx * torch.tan(0.5 * dh), action[..., 2].expand_as(dx), dh], dim=-1)
+    dy = dx * torch.tan(0.5 * dh) + pivot * torch.sin(dh)
+    dx = dx - pivot * (1.0 - torch.cos(dh))
+    return torch.stack([dx, dy, action[..., 2].expand_as(dx), dh], dim=-1)
 
 
 def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tensor, apply: torch.Tensor,
-                 segs) -> torch.Tensor:
+                 segs, pivot: float = 0.0) -> torch.Tensor:
     """The actions [R,N,4] with every ``apply`` [R,N] agent's step that would take its box further off the road
     replaced by the cheapest alternative that does not (see the module doc). ``segs``: :func:`road_edge_segments`
-    rows matching ``last_pose`` [R,N,4].
+    rows matching ``last_pose`` [R,N,4]. ``pivot``: where the alternatives may turn the box about, as a fraction of
+    its length behind the centre (0 = the centre only, as before).
 
     Cost: one centre-to-edge distance per agent; the box corners are only checked for agents whose centre is within
     reach of an edge this step (half the box diagonal + the step + ``REACH_MARGIN``)."""
@@ -236,10 +248,22 @@ def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tens
     nudges = torch.tensor(_NUDGES, device=action.device, dtype=action.dtype)
     scales = torch.tensor(_SCALES, device=action.device, dtype=action.dtype)
     nud, sca = (g.reshape(-1) for g in torch.meshgrid(nudges, scales, indexing="ij"))  # [C]
-    cost = nud.abs() / 0.03 + (1.0 - sca) * 40.0
-    dh = torch.cat([a[f][:, None, 3] + nud, torch.zeros_like(a[f][:, None, 3])], dim=1)  # + standing still
-    cost = torch.cat([cost, cost.new_full((1,), 100.0)])
-    cand = _with_step(a[f][:, None], dh, torch.cat([sca, sca.new_zeros(1)]))  # [F',C+1,4]
+    F = len(f)
+    dh = a[f][:, None, 3] + nud  # [F',C]
+    sca = sca.expand(F, -1)
+    cost = (nud.abs() / 0.03 + (1.0 - sca) * 40.0).expand(F, -1)
+    arm = torch.zeros_like(dh)  # m behind the centre the box turns about
+    if pivot > 0:  # + the heading held; + every alternative once more turning about the pivot (a little dearer)
+        dh = torch.cat([dh, dh.new_zeros(F, len(_SCALES))], dim=1)
+        sca = torch.cat([sca, scales.expand(F, -1)], dim=1)
+        cost = torch.cat([cost, a[f][:, None, 3].abs() / 0.03 + (1.0 - scales) * 40.0], dim=1)
+        turn = (pivot * sz[f][:, 0])[:, None].expand_as(dh)
+        dh, sca, cost = torch.cat([dh, dh], 1), torch.cat([sca, sca], 1), torch.cat([cost, cost + 0.5], 1)
+        arm = torch.cat([torch.zeros_like(turn), turn], dim=1)
+    still = dh.new_zeros(F, 1)
+    dh, sca, arm = torch.cat([dh, still], 1), torch.cat([sca, still], 1), torch.cat([arm, still], 1)  # + standing
+    cost = torch.cat([cost, cost.new_full((F, 1), 100.0)], dim=1)
+    cand = _with_step(a[f][:, None], dh, sca, arm)  # [F',C+1,4]
     cand_pose = actions_to_world(lp[f][:, None], cand)
     dc = _box_offroad(cand_pose, sz[f][:, None].expand(-1, cand.shape[1], -1), rows.rows(f))
     score = torch.where(dc <= allowed[f][:, None], cost, 1e6 + dc)  # allowed: cheapest; none: least far off

@@ -76,6 +76,10 @@ class SamplerOptions:
     # vehicles' / cyclists' steps never take their box further off the road than it is (niva.sim.road_guard); a
     # rule on top of the learned model like the safety gap, off = the model alone.
     road_guard: bool = False
+    # with the road guard: its alternatives may also hold the heading and turn the box about a point this fraction
+    # of its length behind the centre (a car's rear axle: 0.3), so a car touching an edge can drive on along it;
+    # 0 = the centre only (the rule as first measured). See niva.sim.road_guard.
+    road_guard_pivot: float = 0.0
     # a pedestrian whose expected step (the model's mean, before noise) is slower than this many m/s stands still
     # instead of taking the noisy sample; 0 = off (the model alone). A rule like the two above: see `_hold_at_rest`.
     rest_speed: float = 0.0
@@ -89,6 +93,8 @@ class SamplerOptions:
             raise ValueError(f"rows_per_call must be >= 1 or None, got {self.rows_per_call}")
         if self.noise not in ("fixed", "fresh"):
             raise ValueError(f"noise must be 'fixed' or 'fresh', got {self.noise!r}")
+        if not 0.0 <= self.road_guard_pivot <= 0.5:
+            raise ValueError(f"road_guard_pivot must be in [0, 0.5] (of the box length), got {self.road_guard_pivot}")
         if not 0.0 <= self.noise_rho < 1.0:
             raise ValueError(f"noise_rho must be in [0, 1), got {self.noise_rho}")
         if self.num_rollouts < 1 or self.num_steps < 1:
@@ -425,7 +431,8 @@ class ClosedLoopSampler:
                 scenes = _rows(state.batch, slice(None, None, R))  # rows are scene-major: one per scene
                 state = dataclasses.replace(state, road_edges=road_edge_segments(scenes).repeat_rows(R))
             apply = is_kinematic(types) & state.simulated
-            action = keep_on_road(state.last_pose, action, state.batch.size, apply, state.road_edges)
+            action = keep_on_road(state.last_pose, action, state.batch.size, apply, state.road_edges,
+                                  pivot=opt.road_guard_pivot)
         if state.conditioning is not None and bool(state.conditioning.mask[:, :, k].any()):
             obs_pose = state.conditioning.pose[:, :, k]
             obs_action, _ = world_to_actions(torch.stack([state.last_pose, obs_pose], dim=2))

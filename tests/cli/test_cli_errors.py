@@ -91,6 +91,7 @@ def test_missing_checkpoint_is_one_line(tmp_path, capsys):
     ["inspect", "x", "--max-scenarios", "-3"],
     ["rollout", "--data", "x", "--out", "y", "--noise-rho", "1"],
     ["rollout", "--data", "x", "--out", "y", "--noise-rho", "-0.1"],
+    ["rollout", "--data", "x", "--out", "y", "--road-guard-pivot", "0.7"],
 ])
 def test_impossible_counts_are_refused_at_parse_time(argv, capsys):
     with pytest.raises(SystemExit) as exc:

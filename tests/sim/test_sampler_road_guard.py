@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from model_fixtures import tiny_config
 from scenario_builder import full_scenario
@@ -82,6 +83,58 @@ def test_a_box_does_not_creep_off_the_road_step_by_step():
         worst = max(worst, _box_offroad(pose, SIZE[..., :2], EDGE).item())
     assert worst <= 0.0
     assert pose[0, 0, 0].item() > 10.0  # it kept driving along the edge rather than stopping at once
+
+
+def _drive_along_the_edge(heading: float, pivot: float) -> torch.Tensor:
+    """A car touching the edge (its near corner 2 cm inside) and pointing slightly towards it, whose model steers
+    gently away (+0.01 rad a step): 40 guarded steps of 0.8 m."""
+    size = torch.tensor([[[4.8, 2.0, 1.5]]])
+    pose = _pose(1.0 + 0.02 - 2.4 * math.sin(heading), heading)
+    action = torch.tensor([[[0.8, 0.0, 0.0, 0.01]]])
+    for _ in range(40):
+        step = keep_on_road(pose, action, size, torch.tensor([[True]]), EDGE, pivot=pivot)
+        pose = actions_to_world(pose, step)
+        assert _box_offroad(pose, size[..., :2], EDGE).item() <= 1e-6
+    return pose
+
+
+def test_a_car_at_the_edge_drives_on_along_it_when_its_box_may_turn_about_the_rear_axle():
+    # about its centre every turn swings a corner off (away: the rear one; towards: the front one), so the car stood
+    # still at the edge for the rest of the rollout; turning about a rear pivot, or holding its heading, it drives on
+    for heading in (-0.05, -0.1):
+        assert _drive_along_the_edge(heading, pivot=0.0)[0, 0, 0].item() < 8.0  # stood still within 10 steps
+        assert _drive_along_the_edge(heading, pivot=0.3)[0, 0, 0].item() > 30.0
+
+
+def test_a_pivot_of_zero_is_the_rule_as_before():
+    last = _pose(2.0, -0.6)
+    action = torch.tensor([[[2.5, 0.0, 0.0, -0.05]]])
+    assert torch.equal(keep_on_road(last, action, SIZE, torch.tensor([[True]]), EDGE),
+                       keep_on_road(last, action, SIZE, torch.tensor([[True]]), EDGE, pivot=0.0))
+    turned = keep_on_road(last, action, SIZE, torch.tensor([[True]]), EDGE, pivot=0.3)
+    after = _box_offroad(actions_to_world(last, turned), SIZE[..., :2], EDGE)
+    assert after.item() <= 0.0
+
+
+def test_road_guard_pivot_is_a_sampling_default_and_an_override():
+    from sampler_fixtures import tiny_model
+
+    from niva.model.config import SAMPLING_FIELDS
+    from niva.model.provenance import config_fingerprint
+    from niva.sim.niva_policy import NivaPolicy
+
+    assert "sample_road_guard_pivot" in SAMPLING_FIELDS
+    cfg = NivaConfig.profile("cpu")
+    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_road_guard_pivot=0.3))
+    assert "sample_road_guard_pivot" not in cfg.replace(sample_road_guard_pivot=0.0).hashed_fields()
+    model = tiny_model(action_space="kinematic")
+    model.cfg = model.cfg.replace(sample_road_guard=True, sample_road_guard_pivot=0.3)
+    assert NivaPolicy(model=model).options.road_guard_pivot == 0.3
+    assert NivaPolicy(model=model, road_guard_pivot=0.0).options.road_guard_pivot == 0.0
+    assert NivaPolicy(model=model).describe()["road_guard_pivot"] == 0.3
+    assert "road_guard_pivot" not in NivaPolicy(model=model, road_guard_pivot=0.0).describe()
+    with pytest.raises(ValueError, match="road_guard_pivot"):
+        SamplerOptions(road_guard_pivot=0.7)
 
 
 def test_a_box_already_off_goes_no_further_off():
