@@ -10,7 +10,10 @@ other's leader) and whether the follower in the log had a leader within 5 m at t
 also has). Per vehicle rollout the mean speed over the log's valid future steps is set against the log's, split by
 rollouts that were ever held and those that never were: what minADE pays for the rule. A vehicle that stands at
 the end where the log still drives is put down to a leader at the gap, a road edge, a stop line ahead (red or green
-in the log at that step), or none of these (the model stops by itself).
+in the log at that step), or none of these (the model stops by itself); so is the first step at which it fell below
+that speed (if it moved at the start), where the leader is also split by its relative heading and whether it drives
+in the log then (a queue behind a stop that only the rollout has): the end says where vehicles stand, the first stop
+why they began to.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import collections
 import math
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -59,6 +63,44 @@ def _at_stop_line(pose: torch.Tensor, signals, t: int) -> str | None:
     return found
 
 
+def _relation(heading: torch.Tensor, m: int, n: int, t: int) -> str:
+    """Agent ``m``'s heading against agent ``n``'s at step ``t`` (``heading`` [N, 91]): same / oncoming / crossing."""
+    dh = abs(math.remainder(float(heading[m, t] - heading[n, t]), 2 * math.pi))
+    return "same" if dh < math.pi / 4 else "oncoming" if dh > 3 * math.pi / 4 else "crossing"
+
+
+class _Scene(NamedTuple):
+    """One scenario's rollouts as :func:`main` reads them (rollout 0 is the log)."""
+
+    has: torch.Tensor  # [A, 91, N] a leader in the corridor
+    gap: torch.Tensor  # [A, 91, N] its bumper gap, m
+    leader: torch.Tensor  # [A, 91, N] its index
+    valid: torch.Tensor  # [A, N, 91]
+    speed: torch.Tensor  # [A, N, 91] m/s
+    edge: torch.Tensor  # [A, evaluated, 80] signed distance to the road edge (> 0: off the road)
+    pose: torch.Tensor  # [A, N, 91, 4]
+    signals: object  # niva.data.scenario signals (stop points, logged states)
+    rule_gap: float  # the safety gap, m
+
+
+def _stop_cause(s: _Scene, a: int, n: int, t: int, split_leader: bool) -> str:
+    """Why vehicle ``n`` of rollout ``a`` stands at step ``t``: a leader at the gap (``split_leader``: with its
+    relative heading and whether it drives in the log then), a road edge within 0.3 m, a stop line ahead (red or
+    green in the log at ``t``), or none of these (the model)."""
+    from niva.wosac.diagnose import STILL_MOVING
+
+    if bool(s.has[a, t, n]) and float(s.gap[a, t, n]) < s.rule_gap + 0.5:
+        if not split_leader:
+            return "behind a leader"
+        m = int(s.leader[a, t, n])
+        drives = bool(s.valid[0, m, t]) and float(s.speed[0, m, t]) > STILL_MOVING
+        rel = _relation(s.pose[a, ..., 3], m, n, t)
+        return f"behind a leader ({rel}, {'drives' if drives else 'stands'} in the log)"
+    if float(s.edge[a, n, t - T0]) > -0.3:
+        return "at a road edge"
+    return _at_stop_line(s.pose[a, n, t], s.signals, t) or "neither"
+
+
 def main() -> int:
     from bench.where_common import parse_where_args, scenario_batches
     from niva.data.features import nearest_leader
@@ -70,6 +112,7 @@ def main() -> int:
                                                                 help="the rule's bumper gap, m"))
     held = collections.Counter()
     stuck_why = collections.Counter()
+    first_why = collections.Counter()  # the same at the first step below STALLED, for the rollouts that moved then
     rollouts: dict[str, list] = collections.defaultdict(list)  # (log speed, sim speed, ever held, stuck at end)
     for scenario, prepared, b in scenario_batches(args):
         type_of = {t.id: t.object_type for t in scenario.tracks}
@@ -97,8 +140,7 @@ def main() -> int:
                         continue
                     ever = True
                     m = int(j[a, t, n])
-                    dh = abs(math.remainder(float(heading[a, m, t] - heading[a, n, t]), 2 * math.pi))
-                    rel = "same" if dh < math.pi / 4 else "oncoming" if dh > 3 * math.pi / 4 else "crossing"
+                    rel = _relation(heading[a], m, n, t)
                     stands = "stands" if float(speed[a, m, t]) < 0.5 else "moves"
                     mutual = bool(has[a, t, m]) and int(j[a, t, m]) == n
                     log_queue = bool(valid[0, n, t]) and bool(has[0, t, n]) and float(gap[0, t, n]) < 5.0
@@ -119,13 +161,13 @@ def main() -> int:
                 last = int(torch.nonzero(sv)[-1]) + T0
                 stuck = float(speed[a, n, last]) < STALLED and float(speed[0, n, last]) > STILL_MOVING
                 rollouts["vehicle"].append((log_v, sim_v, ever, stuck))
-                if stuck:  # what stops it: a leader at the gap, a road edge within 0.3 m, a stop line (red or
-                    # green in the log at that step), or none of these (the model)
-                    behind = bool(has[a, last, n]) and float(gap[a, last, n]) < args.gap + 0.5
-                    at_edge = float(edge[a, n, last - T0]) > -0.3
-                    why = "behind a leader" if behind else "at a road edge" if at_edge else \
-                        _at_stop_line(pose[a, n, last], signals, last) or "neither"
-                    stuck_why[why] += 1
+                if not stuck:
+                    continue
+                scene = _Scene(has, gap, j, valid, speed, edge, pose, signals, args.gap)
+                stuck_why[_stop_cause(scene, a, n, last, split_leader=False)] += 1
+                if float(speed[a, n, T0 - 1]) >= STALLED:
+                    first = next(t for t in range(T0, last + 1) if bool(sv[t - T0]) and float(speed[a, n, t]) < STALLED)
+                    first_why[_stop_cause(scene, a, n, first, split_leader=True)] += 1
     total = held[("all",)]
     print(f"held steps (kinematic agents at the {args.gap} m gap): {total}")
     for key in sorted(k for k in held if k != ("all",)):
@@ -145,6 +187,8 @@ def main() -> int:
               f"rollouts, "
               f"{ever[stuck].mean() if stuck.any() else 0:.2f} of them ever held; at the end "
               + ", ".join(f"{w} {c / max(sum(stuck_why.values()), 1):.2f}" for w, c in stuck_why.most_common()))
+        print(f"  where the {sum(first_why.values())} of them that moved at the start first fell below {STALLED} m/s: "
+              + ", ".join(f"{w} {c / max(sum(first_why.values()), 1):.2f}" for w, c in first_why.most_common()))
     return 0
 
 

@@ -75,3 +75,32 @@ def test_a_stalled_vehicle_is_put_down_to_the_stop_line_ahead_and_its_logged_lig
     assert gap_where._at_stop_line(facing_north, signals, 60) == "before a green light"
     facing_south = torch.tensor([0.0, 0.0, 0.0, -math.pi / 2], dtype=torch.float64)
     assert gap_where._at_stop_line(facing_south, signals, 30) is None  # the line is behind it
+
+
+def test_a_stop_is_put_down_to_the_leader_at_the_gap_split_by_what_the_leader_does_in_the_log():
+    from niva.data.scenario import TrafficSignals
+
+    gap_where = _load("gap_where")
+    A, N, T = 2, 2, 91  # rollout 0 is the log
+    pose = torch.zeros(A, N, T, 4, dtype=torch.float64)
+    pose[:, 1, :, 0] = 7.0  # agent 1 stands 7 m ahead of agent 0, both facing +x
+    valid = torch.ones(A, N, T, dtype=torch.bool)
+    speed = torch.zeros(A, N, T, dtype=torch.float64)
+    speed[0, 1] = 5.0  # in the log the leader drives
+    has = torch.zeros(A, T, N, dtype=torch.bool)
+    has[1, :, 0] = True
+    gap = torch.full((A, T, N), 2.1, dtype=torch.float64)
+    leader = torch.ones(A, T, N, dtype=torch.long)
+    edge = torch.full((A, N, 80), -2.0, dtype=torch.float64)
+    signals = TrafficSignals(lane_id=np.zeros(0, dtype=np.int64), state=np.zeros((T, 0), dtype=np.int8),
+                             stop_point=np.zeros((0, 3), dtype=np.float32))
+    scene = gap_where._Scene(has, gap, leader, valid, speed, edge, pose, signals, 2.0)
+    assert gap_where._stop_cause(scene, 1, 0, 40, split_leader=False) == "behind a leader"
+    assert gap_where._stop_cause(scene, 1, 0, 40, split_leader=True) == "behind a leader (same, drives in the log)"
+    pose[1, 1, :, 3] = math.pi  # the leader faces the follower
+    speed[0, 1] = 0.0
+    assert gap_where._stop_cause(scene, 1, 0, 40, split_leader=True) == "behind a leader (oncoming, stands in the log)"
+    has[1, :, 0] = False
+    edge[1, 0, 40 - 11] = -0.1  # 10 cm from the road edge
+    assert gap_where._stop_cause(scene, 1, 0, 40, split_leader=True) == "at a road edge"
+    assert gap_where._stop_cause(scene, 1, 0, 41, split_leader=True) == "neither"
