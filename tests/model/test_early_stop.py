@@ -46,10 +46,11 @@ def test_pretrain_end_is_idempotent():
     assert pretrain_end(h, RULE, end) == end
 
 
-def test_the_shipped_default_meets_the_rule_exactly_at_its_cap():
-    # models/niva_cpu.provenance.json: its validation history; the standard profile's rule fires at step 1,600,
-    # the end of its teacher-forced schedule - so the shipped model is what a standard-profile cell would train.
-    prov = json.loads((ROOT / "models" / "niva_cpu.provenance.json").read_text())
+def test_the_ablation_default_meets_the_rule_exactly_at_its_cap():
+    # models/niva_cpu_ablation.provenance.json (the standard profile's reused default model, the shipped file until
+    # 2026-12-20): its validation history; the standard profile's rule fires at step 1,600, the end of its
+    # teacher-forced schedule - so the committed model is what a standard-profile cell would train.
+    prov = json.loads((ROOT / "models" / "niva_cpu_ablation.provenance.json").read_text())
     curve = prov["validation_history"]
     assert plateau_step(curve, RULE, planned=1600) == 1600
     assert plateau_step(curve, RULE, planned=1400) is None
