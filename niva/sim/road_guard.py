@@ -15,8 +15,9 @@ the one that leaves it least far off. With ``pivot`` > 0 the grid also holds the
 to the way it points) and every alternative once more with the box turning about a point ``pivot`` x its length
 behind its centre (a car's rear axle, about 0.3) instead of about the centre. Why: a box pivoting about its centre
 swings its rear corner out by half its length times the turn, so a car touching an edge could neither steer away
-from it (rear corner off) nor towards it (front corner off): measured, it stood still there for the rest of the
-rollout (15 % of the vehicle rollouts that stall where the log drives first stop at a road edge, in their lane).
+from it (rear corner off) nor towards it (front corner off) and stood still there for the rest of the rollout
+(tested). Measured: 15 % of the vehicle rollouts that stall where the log drives first stop at a road edge; the
+pivot removes a fifth of those and nothing detectable in realism, so it is off by default (README "Levers").
 Road edges are the whole map's road-edge polylines where the caller hands
 them (``NivaPolicy`` does, :func:`scene_edge_segments`), else the scene's road-edge map tokens (the nearest
 ``max_map_tokens``); the distance is a 2D check, not the metric: ``niva.wosac.fast.map_features.distance_to_road_edge``
