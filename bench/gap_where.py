@@ -127,6 +127,7 @@ def main() -> int:
         edge = compute_features(b).distance_to_road_edge[0]  # [A, evaluated, 80] (> 0: off the road)
         heading = pose[..., 3]  # [A, N, 91]
         signals = scenario_from_proto(scenario).signals
+        scene = _Scene(has, gap, j, valid, speed, edge, pose, signals, args.gap)
         for a in range(1, A):
             for n in range(N):
                 if int(kinds[n]) not in (1, 3):
@@ -163,7 +164,6 @@ def main() -> int:
                 rollouts["vehicle"].append((log_v, sim_v, ever, stuck))
                 if not stuck:
                     continue
-                scene = _Scene(has, gap, j, valid, speed, edge, pose, signals, args.gap)
                 stuck_why[_stop_cause(scene, a, n, last, split_leader=False)] += 1
                 if float(speed[a, n, T0 - 1]) >= STALLED:
                     first = next(t for t in range(T0, last + 1) if bool(sv[t - T0]) and float(speed[a, n, t]) < STALLED)
