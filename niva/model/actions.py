@@ -120,9 +120,10 @@ def cap_to_gap(action: torch.Tensor, gap: torch.Tensor, lead_dx: torch.Tensor, a
     ``v_l = lead_dx / dt`` braking as hard, ``v dt + v^2 / 2b <= gap - min_gap + v_l^2 / 2b``. Why: the plain cap
     lets a vehicle keep its speed until the gap and then stop in one step (an impossible deceleration, and a
     follower that stands where the log's, braking early, still rolls)."""
-    cap = (gap + lead_dx.clamp(min=0.0) - min_gap).clamp(min=0.0)
+    lead = lead_dx.clamp(min=0.0)
+    cap = (gap + lead - min_gap).clamp(min=0.0)
     if brake > 0:
-        v_lead = lead_dx.clamp(min=0.0) / dt
+        v_lead = lead / dt
         room = (gap - min_gap).clamp(min=0.0)
         v_safe = -brake * dt + torch.sqrt((brake * dt) ** 2 + 2.0 * brake * room + v_lead**2)
         cap = torch.minimum(cap, v_safe * dt)

@@ -250,14 +250,18 @@ def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tens
     scales = torch.tensor(_SCALES, device=action.device, dtype=action.dtype)
     nud, sca = (g.reshape(-1) for g in torch.meshgrid(nudges, scales, indexing="ij"))  # [C]
     F = len(f)
+
+    def price(turn: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:  # the grid's cost of a nudge and a scale
+        return turn.abs() / 0.03 + (1.0 - scale) * 40.0
+
     dh = a[f][:, None, 3] + nud  # [F',C]
     sca = sca.expand(F, -1)
-    cost = (nud.abs() / 0.03 + (1.0 - sca) * 40.0).expand(F, -1)
+    cost = price(nud, sca)
     arm = torch.zeros_like(dh)  # m behind the centre the box turns about
     if pivot > 0:  # + the heading held; + every alternative once more turning about the pivot (a little dearer)
         dh = torch.cat([dh, dh.new_zeros(F, len(_SCALES))], dim=1)
         sca = torch.cat([sca, scales.expand(F, -1)], dim=1)
-        cost = torch.cat([cost, a[f][:, None, 3].abs() / 0.03 + (1.0 - scales) * 40.0], dim=1)
+        cost = torch.cat([cost, price(a[f][:, None, 3], scales)], dim=1)  # holding it = nudging by -dh
         turn = (pivot * sz[f][:, 0])[:, None].expand_as(dh)
         dh, sca, cost = torch.cat([dh, dh], 1), torch.cat([sca, sca], 1), torch.cat([cost, cost + 0.5], 1)
         arm = torch.cat([torch.zeros_like(turn), turn], dim=1)
