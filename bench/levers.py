@@ -34,15 +34,16 @@ KEYS = ("realism_meta_metric", "kinematic_metrics", "interactive_metrics", "map_
 SHORT = ("realism", "kinematic", "interactive", "map", "minADE", "collision", "offroad", "red light")
 
 
+FLOAT_OPTIONS = ("noise_scale", "safety_gap", "rest_speed", "gap_brake", "noise_rho", "road_guard_pivot")
+
+
 def parse_variant(text: str) -> tuple[str, dict]:
     name, _, rest = text.partition("=")
     ckpt, _, opts = rest.partition(":")
     kwargs: dict = {"checkpoint": ckpt}
     for item in filter(None, opts.split(",")):
         k, _, v = item.partition("=")
-        kwargs[k] = float(v) if k in ("noise_scale", "safety_gap", "rest_speed", "gap_brake",
-                                                      "noise_rho", "road_guard_pivot") else \
-            (int(v) if k in ("n_map", "n_agent") else v)
+        kwargs[k] = float(v) if k in FLOAT_OPTIONS else (int(v) if k in ("n_map", "n_agent") else v)
     if not name or not ckpt:
         raise SystemExit(f"--variant {text!r}: expected NAME=CHECKPOINT[:key=value,...]")
     return name, kwargs
