@@ -31,7 +31,7 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
-                                  "sample_road_guard_pivot"})
+                                  "sample_road_guard_pivot", "style_free_bits_in_finetune"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -130,6 +130,10 @@ class NivaConfig:
     # [choice beyond the paper] against posterior collapse of the style: KL(q(b) || N(0, I)) below this many nats per
     # agent costs nothing (free bits); 0 = the paper's plain KL.
     style_free_bits: float = 0.0
+    # [choice beyond the paper] whether the free bits also apply in the closed-loop fine-tuning stage. False: the
+    # fine-tuning pays the full KL(q(b) || N(0, I)) (with free bits there the style KL grew without bound over 900
+    # fine-tuning steps: README, "Both minADE levers at once diverge"); True keeps them in both stages.
+    style_free_bits_in_finetune: bool = True
     # [choice beyond the paper] against dead intentions (a hard E-step can give every agent to one code): every this
     # many steps, a code the E-step gave fewer than 1/(4K) of the agents since the last check restarts as a perturbed
     # copy of the most used one (k-means style splitting, Niva.reset_dead_intentions); 0 = off (the paper).

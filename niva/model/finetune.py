@@ -13,7 +13,8 @@ rollout fine-tuning, Zhang et al. 2024), in NIVA's continuous action space:
    support; a winner-takes-all form of CAT-K's "closest token" target); or "recovery" - the action from each
    rolled-out state straight to the logged next pose (``niva.model.actions.recovery_actions``,
    ``Niva.loss(target_pose=...)``), which after a drift of decimetres asks for a physically implausible jump.
-   Either way the usual variational-EM loss runs on the rolled-out batch.
+   Either way the usual variational-EM loss runs on the rolled-out batch (with the plain style KL where
+   ``style_free_bits_in_finetune`` is off).
 
 ``finetune_loss(model, batch, K, generator)`` is one fine-tuning step's objective; ``niva.model.train`` runs it
 for ``finetune_steps`` steps after the teacher-forced schedule.
@@ -89,6 +90,7 @@ def finetune_loss(model, batch: NivaBatch, candidates: int, generator: torch.Gen
     state straight back to the logged next pose. ``train_model``: the module to call (a DDP wrapper)."""
     pose, valid = guided_rollout(model, batch, candidates, generator, constraints)
     rolled = dataclasses.replace(batch, pose=pose, valid=valid)
+    kl = {} if model.cfg.style_free_bits_in_finetune else {"style_free_bits": 0.0}  # plain KL in this stage
     if target == "best":
-        return (train_model or model)(rolled)
-    return (train_model or model)(rolled, target_pose=batch.pose, target_valid=batch.valid)
+        return (train_model or model)(rolled, **kl)
+    return (train_model or model)(rolled, target_pose=batch.pose, target_valid=batch.valid, **kl)

@@ -1117,14 +1117,16 @@ class Niva(nn.Module):
     # ------------------------------------------------------------------------------------------ training loss
     def loss(self, batch: NivaBatch, n_map: int | None = None, n_agent: int | None = None,
              sample_style: bool = True, target_pose: torch.Tensor | None = None,
-             target_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+             target_valid: torch.Tensor | None = None,
+             style_free_bits: float | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Variational-EM objective (spec section 6) per valid agent-step: ``(NLL + KL_z + KL_b) / #steps``.
 
         E-step (no grad, dropout off): q(z) from the open-loop marginal likelihood (with the goal lever, plus the
         weighted goal density), k* = argmax; q(b) by the recognition layer, ``b = m + sqrt(v) * eps``
-        (``sample_style=False`` uses the mean). With ``estep_goal_weight`` w > 0 the loss adds
-        ``w * -log N(goal; m_k*, v_k*)`` per agent with a goal (the goal head's M-step). Logs (floats, detached):
-        ``nll`` (closed-loop, nats per agent-step, physical units), ``nll_open``, ``kl_z`` and ``kl_b`` (per agent),
+        (``sample_style=False`` uses the mean); ``style_free_bits`` overrides ``cfg.style_free_bits`` (the
+        fine-tuning stage passes 0 where ``cfg.style_free_bits_in_finetune`` is off). With ``estep_goal_weight``
+        w > 0 the loss adds ``w * -log N(goal; m_k*, v_k*)`` per agent with a goal (the goal head's M-step). Logs
+        (floats, detached): ``nll`` (closed-loop, nats per agent-step, physical units), ``nll_open``, ``kl_z`` and ``kl_b`` (per agent),
         ``loss``, ``steps`` and ``agents`` (counts), ``nll_future`` (steps after the current index); with the goal
         lever ``goal_nll`` (per agent with a goal, scaled goal units) and ``goal_agents``.
         """
@@ -1158,7 +1160,7 @@ class Niva(nn.Module):
         kl_z = (kl_categorical(q_z, log_prior.float()) * agents).sum()
         kl_b_agent = kl_diag_gaussian_std_normal(m.float(), lv.float())
         kl_b = (kl_b_agent * agents).sum()
-        free = self.cfg.style_free_bits
+        free = self.cfg.style_free_bits if style_free_bits is None else style_free_bits
         kl_b_cost = kl_b if free <= 0 else (kl_b_agent.clamp(min=free) * agents).sum()
         if self.training and self.cfg.intention_reset_every > 0:
             self.intention_usage += torch.bincount(k_star[agents.bool()], minlength=self.cfg.num_intentions).to(

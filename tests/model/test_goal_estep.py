@@ -205,7 +205,8 @@ def test_off_the_paper_model_draws_and_hashes_as_before():
         assert torch.equal(p, mine[name]), name
     cfg = NivaConfig.profile("cpu")
     assert "estep_goal_weight" not in cfg.hashed_fields()
-    at_default = ("estep_goal_weight", "goal_means", "sample_noise_rho", "sample_road_guard_pivot")  # in the profile
+    at_default = ("estep_goal_weight", "goal_means", "sample_noise_rho", "sample_road_guard_pivot",
+                  "style_free_bits_in_finetune")  # at their defaults in the profile
     assert cfg.hashed_fields() == {k: v for k, v in cfg.to_dict().items() if k not in at_default}
     on = dataclasses.replace(cfg, estep_goal_weight=2.0)
     assert on.hashed_fields()["estep_goal_weight"] == 2.0

@@ -446,6 +446,36 @@ def test_style_free_bits_only_change_the_style_kl_term():
     assert torch.equal(logs0["kl_b"], logs1["kl_b"])  # the logged KL is the true one
 
 
+def test_fine_tuning_pays_the_plain_style_kl_where_the_free_bits_stop_at_it():
+    from model_fixtures import batch_of, scenes, tiny_config
+
+    from niva.model.finetune import finetune_loss
+    from niva.model.niva import Niva
+
+    assert NivaConfig().style_free_bits_in_finetune  # default: the free bits apply in both stages, as before
+    torch.manual_seed(0)
+    both = Niva(tiny_config(style_free_bits=5.0)).eval()
+    plain = Niva(tiny_config(style_free_bits=5.0, style_free_bits_in_finetune=False)).eval()
+    plain.load_state_dict(both.state_dict())
+    batch = batch_of(scenes(), both.cfg)
+    runs = []
+    for model in (both, plain):
+        torch.manual_seed(1)  # the style's reparameterised draw
+        runs.append(finetune_loss(model, batch, candidates=4, generator=torch.Generator().manual_seed(0)))
+    (loss_b, logs_b), (loss_p, logs_p) = runs
+    assert torch.equal(logs_b["kl_b"], logs_p["kl_b"]) and 0 < float(logs_b["kl_b"]) < 5.0  # same rollout, same KL
+    assert torch.equal(logs_b["nll"], logs_p["nll"])
+    agents, steps = logs_b["agents"], logs_b["steps"]
+    # every agent's KL is below the 5 free nats: with them the term costs 5 per agent, without it the KL itself
+    assert torch.isclose((loss_b - loss_p) * steps, 5.0 * agents - logs_b["kl_b"] * agents, rtol=1e-4, atol=1e-5)
+    # the teacher-forced loss keeps the free bits either way
+    torch.manual_seed(1)
+    tf_b, _ = both.loss(batch)
+    torch.manual_seed(1)
+    tf_p, _ = plain.loss(batch)
+    assert torch.equal(tf_b, tf_p)
+
+
 def test_dead_intentions_restart_as_copies_of_the_busiest_one():
     from model_fixtures import batch_of, scenes, tiny_config
 
