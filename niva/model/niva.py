@@ -1126,9 +1126,9 @@ class Niva(nn.Module):
         (``sample_style=False`` uses the mean); ``style_free_bits`` overrides ``cfg.style_free_bits`` (the
         fine-tuning stage passes 0 where ``cfg.style_free_bits_in_finetune`` is off). With ``estep_goal_weight``
         w > 0 the loss adds ``w * -log N(goal; m_k*, v_k*)`` per agent with a goal (the goal head's M-step). Logs
-        (floats, detached): ``nll`` (closed-loop, nats per agent-step, physical units), ``nll_open``, ``kl_z`` and ``kl_b`` (per agent),
-        ``loss``, ``steps`` and ``agents`` (counts), ``nll_future`` (steps after the current index); with the goal
-        lever ``goal_nll`` (per agent with a goal, scaled goal units) and ``goal_agents``.
+        (floats, detached): ``nll`` (closed-loop, nats per agent-step, physical units), ``nll_open``, ``kl_z`` and
+        ``kl_b`` (per agent), ``loss``, ``steps`` and ``agents`` (counts), ``nll_future`` (steps after the current
+        index); with the goal lever ``goal_nll`` (per agent with a goal, scaled goal units) and ``goal_agents``.
         """
         n_map = self.cfg.n_map if n_map is None else n_map
         n_agent = self.cfg.n_agent if n_agent is None else n_agent
