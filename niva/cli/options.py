@@ -57,7 +57,7 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
 _NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
-                 "noise_rho", "road_guard_pivot",
+                 "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard",
                  "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
@@ -86,6 +86,10 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--gap-brake", type=non_negative_float, default=None, metavar="B",
                    help="with the safety gap: brake for the leader in time, at B m/s^2 (Gipps' safe speed; 0 = stop "
                         "at the gap in one step; default: the checkpoint's sample_gap_brake)")
+    g.add_argument("--gap-heading", type=float_between(0.0, 180.0, "degrees"), default=None, metavar="DEG",
+                   help="with the safety gap: only agents heading within DEG degrees of the follower's heading are "
+                        "its leader (180 = any agent in the corridor ahead; default: the checkpoint's "
+                        "sample_gap_heading)")
     g.add_argument("--road-guard", choices=("true", "false"), default=None,
                    help="vehicle/cyclist steps never take the box further off the road (niva.sim.road_guard; "
                         "default: the checkpoint's sample_road_guard)")
@@ -93,6 +97,9 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
                    help="with the road guard: let its alternatives hold the heading and turn the box about a point F "
                         "x its length behind the centre (0.3: a car's rear axle; 0 = the centre only; default: the "
                         "checkpoint's sample_road_guard_pivot)")
+    g.add_argument("--centre-line-guard", choices=("true", "false"), default=None,
+                   help="vehicle/cyclist steps never take the box further across a solid yellow centre line "
+                        "(niva.sim.road_guard; default: the checkpoint's sample_centre_line_guard)")
     g.add_argument("--rest-speed", type=non_negative_float, default=None, metavar="V",
                    help="a pedestrian whose expected step is slower than V m/s stands still (0 = off; default: the "
                         "checkpoint's sample_rest_speed)")

@@ -112,12 +112,13 @@ LEADER_RANGE = 60.0  # m ahead that a leader or a stop line is looked for
 RED_STATES = (1, 2, 4, 5, 7, 8)  # TrafficSignalLaneState: ARROW_STOP/CAUTION, STOP, CAUTION, FLASHING_STOP/CAUTION
 
 
-def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
+def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor, max_heading: float | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The nearest valid agent ahead in each agent's corridor at each step: ``(has [B,T,N], bumper gap [B,T,N] in
     m, leader index [B,T,N])`` for poses [B,N,T,4], ``valid`` [B,N,T], ``size`` [B,N,3] (length, width, height).
     Ahead: 0 < longitudinal offset < ``LEADER_RANGE`` in the agent's frame, lateral offset under half the two
-    widths + 0.3 m."""
+    widths + 0.3 m. ``max_heading`` (rad): only agents whose heading differs from the agent's by at most this
+    count (None = any heading; the model's features use any)."""
     B, N, T, _ = pose.shape
     h = pose[..., 3]
     xt, yt = pose[..., 0].transpose(1, 2), pose[..., 1].transpose(1, 2)
@@ -131,6 +132,10 @@ def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
     vt = valid.transpose(1, 2)
     cand = (vt[:, :, None, :] & vt[:, :, :, None] & (lx > 0) & (lx < LEADER_RANGE) & (ly.abs() < corridor)
             & ~torch.eye(N, dtype=torch.bool, device=pose.device))
+    if max_heading is not None:
+        ht = h.transpose(1, 2)  # [B,T,N]
+        dh = torch.remainder(ht[:, :, None, :] - ht[:, :, :, None] + math.pi, 2 * math.pi) - math.pi
+        cand &= dh.abs() <= max_heading
     near, j = torch.where(cand, lx, torch.full_like(lx, float("inf"))).min(-1)  # [B,T,N]
     has = torch.isfinite(near)
     gap = near - 0.5 * (length[:, None, :] + length.gather(1, j.reshape(B, -1)).reshape(B, T, N))
@@ -193,6 +198,9 @@ def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
 LANE_FEATURE_DIM = 4
 LANE_TOKEN_TYPES = (1, 2, 3, 4)  # map token types of lane centres (MapType.LANE + subtype)
 ROAD_EDGE_TOKEN_TYPES = tuple(_TYPE_OFFSET[MapType.ROAD_EDGE] + k for k in range(_SUBTYPE_COUNT[MapType.ROAD_EDGE]))
+# RoadLine.RoadLineType SOLID_SINGLE_YELLOW (6), SOLID_DOUBLE_YELLOW (7): the centre lines traffic does not cross
+SOLID_YELLOW_LINE_TYPES = (6, 7)
+CENTRE_LINE_TOKEN_TYPES = tuple(_TYPE_OFFSET[MapType.ROAD_LINE] + k for k in SOLID_YELLOW_LINE_TYPES)
 
 
 def lane_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> torch.Tensor:
@@ -209,6 +217,14 @@ def road_edge_token_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> torc
     for t in ROAD_EDGE_TOKEN_TYPES:
         edge |= map_type == t
     return edge & map_mask
+
+
+def centre_line_token_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> torch.Tensor:
+    """bool [B,M]: the map tokens that are solid yellow centre lines (the sampler's centre-line rule)."""
+    line = torch.zeros_like(map_mask)
+    for t in CENTRE_LINE_TOKEN_TYPES:
+        line |= map_type == t
+    return line & map_mask
 
 
 def lane_features(pose: torch.Tensor, valid: torch.Tensor, map_pose: torch.Tensor, lanes: torch.Tensor) -> torch.Tensor:

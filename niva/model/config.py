@@ -23,7 +23,8 @@ from niva.errors import NivaError
 # (a resume may change them; the config fingerprint leaves them out).
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
                              "sample_road_guard", "sample_rest_speed", "sample_gap_brake",
-                             "sample_noise_rho", "sample_road_guard_pivot"})
+                             "sample_noise_rho", "sample_road_guard_pivot", "sample_gap_heading",
+                             "sample_centre_line_guard"})
 
 
 
@@ -31,7 +32,8 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # provenance, the ablation jobs' model cache): ``NivaConfig.hashed_fields`` leaves each out while it holds its
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
-                                  "sample_road_guard_pivot", "style_free_bits_in_finetune"})
+                                  "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
+                                  "sample_centre_line_guard"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -116,12 +118,18 @@ class NivaConfig:
     # one step - a vehicle's speed is capped where braking at this many m/s^2 (after one step) would no longer stop
     # it at the gap behind a leader braking as hard (Gipps' safe speed). 0 = the last-moment cap alone. A rule.
     sample_gap_brake: float = 0.0
+    # [choice beyond the paper] with the safety gap: the largest heading difference (degrees) at which an agent
+    # ahead counts as the leader; 180 = any agent in the straight corridor (niva.sim.sampler.SamplerOptions).
+    sample_gap_heading: float = 180.0
     # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further off the road than it is
     # (niva.sim.road_guard). A rule, not learned: measured as a lever; False = the learned model alone.
     sample_road_guard: bool = False
     # [choice beyond the paper] with the road guard: its alternatives may also hold the heading and turn the box
     # about a point this fraction of its length behind the centre (a car's rear axle, 0.3); 0 = about the centre only.
     sample_road_guard_pivot: float = 0.0
+    # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further across a solid yellow centre
+    # line (niva.sim.road_guard). A rule like the road guard; False = not checked.
+    sample_centre_line_guard: bool = False
     # [choice beyond the paper] a pedestrian whose expected step is slower than this (m/s) stands still instead of
     # taking the noisy sample (niva.sim.sampler.Sampler._hold_at_rest). A rule: measured as a lever; 0 = off.
     sample_rest_speed: float = 0.0
@@ -187,6 +195,8 @@ class NivaConfig:
                               f"{self.sample_road_guard_pivot}")
         if not 0.0 <= self.sample_noise_rho < 1.0:
             raise ConfigError(f"sample_noise_rho must be in [0, 1), got {self.sample_noise_rho}")
+        if not 0.0 <= self.sample_gap_heading <= 180.0:
+            raise ConfigError(f"sample_gap_heading must be in [0, 180] degrees, got {self.sample_gap_heading}")
         if self.estep_goal_weight < 0:
             raise ConfigError(f"estep_goal_weight must be >= 0 (0 = the paper's E-step), got {self.estep_goal_weight}")
         if self.goal_means not in GOAL_MEANS:

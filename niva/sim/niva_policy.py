@@ -58,7 +58,8 @@ class NivaPolicy(Policy):
                  noise_scale: float | None = None, constraints: bool | None = None,
                  safety_gap: float | None = None, road_guard: bool | str | None = None, rest_speed: float | None = None,
                  gap_brake: float | None = None, noise_rho: float | None = None,
-                 road_guard_pivot: float | None = None,
+                 road_guard_pivot: float | None = None, gap_heading: float | None = None,
+                 centre_line_guard: bool | str | None = None,
                  intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
@@ -79,7 +80,10 @@ class NivaPolicy(Policy):
                                       noise_scale=float(cfg.sample_temperature if noise_scale is None else noise_scale),
                                       noise_rho=float(cfg.sample_noise_rho if noise_rho is None else noise_rho),
                                       road_guard_pivot=float(cfg.sample_road_guard_pivot if road_guard_pivot is None
-                                                             else road_guard_pivot))
+                                                             else road_guard_pivot),
+                                      gap_heading=float(cfg.sample_gap_heading if gap_heading is None else gap_heading),
+                                      centre_line_guard=(cfg.sample_centre_line_guard if centre_line_guard is None
+                                                         else _flag(centre_line_guard)))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -124,11 +128,15 @@ class NivaPolicy(Policy):
             controls = Controls(*(None if c is None else c.to(self.device) for c in
                                   (controls.intention, controls.style, controls.style_mask)))
         state = sampler.start(nb, [int(s) for s in seeds], controls=controls)
-        if sampler.options.road_guard:  # the whole map's road edges, not only those among the model's map tokens
-            from niva.sim.road_guard import scene_edge_segments
+        from niva.sim.road_guard import scene_edge_segments
 
-            edges = scene_edge_segments([arr.map for arr in batch.scenarios], nb.origin)
+        maps = [arr.map for arr in batch.scenarios]
+        if sampler.options.road_guard:  # the whole map's road edges, not only those among the model's map tokens
+            edges = scene_edge_segments(maps, nb.origin)
             state = dataclasses.replace(state, road_edges=edges.repeat_rows(num_rollouts))
+        if sampler.options.centre_line_guard:  # the same for the centre lines
+            lines = scene_edge_segments(maps, nb.origin, centre_lines=True)
+            state = dataclasses.replace(state, centre_lines=lines.repeat_rows(num_rollouts))
         return {"sampler": sampler, "state": state, "rows": torch.from_numpy(index).to(self.device),
                 "origin": nb.origin.double(), "num_lanes": [s.sig_pose.shape[0] for s in scenes]}
 
@@ -173,6 +181,10 @@ class NivaPolicy(Policy):
             out["noise_rho"] = opt.noise_rho
         if opt.road_guard and opt.road_guard_pivot > 0:  # the same
             out["road_guard_pivot"] = opt.road_guard_pivot
+        if opt.safety_gap > 0 and opt.gap_heading < 180.0:  # the same
+            out["gap_heading"] = opt.gap_heading
+        if opt.centre_line_guard:  # the same
+            out["centre_line_guard"] = True
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}
         if self.aggressiveness:

@@ -23,6 +23,13 @@ them (``NivaPolicy`` does, :func:`scene_edge_segments`), else the scene's road-e
 ``max_map_tokens``); the distance is a 2D check, not the metric: ``niva.wosac.fast.map_features.distance_to_road_edge``
 is the exact port of the official feature (z-aware segment choice, the full map), a layer above and 50x the work
 per step; here only the side rule at vertices is shared with it.
+
+Centre lines (``lines``, ``SamplerOptions.centre_line_guard``): the solid yellow lines between the two directions
+of a road are kept the same way, from whichever side the agent is on (the side of its centre before the step): no
+step takes its box further across one, and beyond a line's open end (inside a junction) it does not bind. Why: on
+the curves of a two-way road the learned model's lateral drift takes 3.5 % of the vehicle rollouts across a solid
+yellow line, which no logged vehicle crosses; the oncoming cars then stop face to face under the safety gap and
+hold everyone behind them (the stall diagnosis of README "Levers").
 """
 
 from __future__ import annotations
@@ -31,7 +38,7 @@ from typing import NamedTuple
 
 import torch
 
-from niva.data.features import MAP_COORD_SCALE, NivaBatch, road_edge_token_mask
+from niva.data.features import MAP_COORD_SCALE, SOLID_YELLOW_LINE_TYPES, NivaBatch, road_edge_token_mask
 from niva.model.actions import actions_to_world
 
 # heading nudges (rad) and step scales tried; cost |nudge| / 0.03 + 40 (1 - scale), standing still last: any nudge
@@ -66,8 +73,9 @@ class EdgeSegments(NamedTuple):
         return EdgeSegments(*(x.repeat_interleave(r, dim=0) for x in self))
 
 
-def road_edge_segments(batch: NivaBatch) -> EdgeSegments:
-    """Road-edge segments of each scene of ``batch`` in the model frame (from its road-edge map tokens)."""
+def road_edge_segments(batch: NivaBatch, token_mask=road_edge_token_mask) -> EdgeSegments:
+    """Road-edge segments of each scene of ``batch`` in the model frame (from its road-edge map tokens; with
+    ``token_mask`` = ``niva.data.features.centre_line_token_mask``, its centre-line tokens)."""
     B, M, _ = batch.map_pose.shape
     P = (batch.map_feat.shape[-1] - 1) // 2
     local = batch.map_feat[..., : 2 * P].reshape(B, M, P, 2) * MAP_COORD_SCALE
@@ -76,7 +84,7 @@ def road_edge_segments(batch: NivaBatch) -> EdgeSegments:
     py = batch.map_pose[..., 1, None] + s * local[..., 0] + c * local[..., 1]
     pts = torch.stack([px, py], dim=-1)  # [B,M,P,2]
     start, end = pts[:, :, :-1].reshape(B, -1, 2), pts[:, :, 1:].reshape(B, -1, 2)
-    edge = road_edge_token_mask(batch.map_type, batch.map_mask)[:, :, None].expand(B, M, P - 1).reshape(B, -1)
+    edge = token_mask(batch.map_type, batch.map_mask)[:, :, None].expand(B, M, P - 1).reshape(B, -1)
     valid = edge & ((end - start).norm(dim=-1) > 1e-3)  # token padding repeats its last point
     # keep only the road-edge segments (most map tokens are lanes and lines): [B, S_max]
     S = max(int(valid.sum(-1).max()), 1)
@@ -113,18 +121,23 @@ def segments_from_polylines(polylines: list[torch.Tensor]) -> EdgeSegments:
                         end[:, nxt.clamp(max=S - 1)], ~first[None], ~last[None])
 
 
-def scene_edge_segments(maps, origins: torch.Tensor) -> EdgeSegments:
+def scene_edge_segments(maps, origins: torch.Tensor, centre_lines: bool = False) -> EdgeSegments:
     """The FULL road-edge polylines of each scene's map (``MapPolylines``, world frame) in the model frame (minus
-    ``origins`` [B, >=2]), rows padded to the longest. Why: the model's map tokens are only the nearest
-    ``max_map_tokens`` of a scene (256 in the CPU profile), which can leave half of a large scene's road edges out;
-    the policy, which has the whole scenario, hands the sampler these instead."""
+    ``origins`` [B, >=2]), rows padded to the longest; ``centre_lines``: its solid yellow lines instead. Why: the
+    model's map tokens are only the nearest ``max_map_tokens`` of a scene (256 in the CPU profile), which can leave
+    half of a large scene's road edges out; the policy, which has the whole scenario, hands the sampler these."""
     from niva.data.scenario import MapType
+
+    def wanted(f: int) -> bool:
+        if centre_lines:
+            return m.feature_type[f] == MapType.ROAD_LINE and int(m.feature_subtype[f]) in SOLID_YELLOW_LINE_TYPES
+        return m.feature_type[f] == MapType.ROAD_EDGE
 
     rows = []
     for m, origin in zip(maps, origins):
         polys = []
         for f in range(m.num_features):
-            if m.feature_type[f] == MapType.ROAD_EDGE and m.start[f + 1] - m.start[f] >= 2:
+            if wanted(f) and m.start[f + 1] - m.start[f] >= 2:
                 pts = torch.as_tensor(m.points[m.start[f]: m.start[f + 1], :2], dtype=torch.float64)
                 polys.append((pts - origin[:2].double().cpu()).float())
         rows.append(segments_from_polylines(polys) if polys else None)
@@ -163,10 +176,11 @@ def _projection(points: torch.Tensor, start: torch.Tensor, end: torch.Tensor):
     return raw, (p - raw.clamp(0.0, 1.0)[..., None] * e).norm(dim=-1)
 
 
-def signed_edge_distance(points: torch.Tensor, segs: EdgeSegments) -> torch.Tensor:
+def signed_edge_distance(points: torch.Tensor, segs: EdgeSegments, open_ends: bool = False) -> torch.Tensor:
     """Signed distance of ``points`` [R,Q,2] to the nearest valid segment of their row: positive right of it (off
     the road). At a vertex the side is decided from both segments and the corner's convexity, as the official
-    code does. Rows without a segment give -inf (nothing to leave)."""
+    code does. Rows without a segment give -inf (nothing to leave); with ``open_ends`` so do points beyond an
+    open end of their nearest polyline (a line, not a boundary: past its end it divides nothing)."""
     raw, d = _projection(points, segs.start, segs.end)
     j = d.masked_fill(~segs.valid[:, None], float("inf")).argmin(-1, keepdim=True)  # [R,Q,1]
     Q = points.shape[1]
@@ -185,14 +199,22 @@ def signed_edge_distance(points: torch.Tensor, segs: EdgeSegments) -> torch.Tens
     after = torch.where(_cross(e - s, ne - e) > 0, torch.maximum(n, n_next), torch.minimum(n, n_next))
     sign = torch.where((t < 0) & pick(segs.has_prev), before, torch.where((t > 1) & pick(segs.has_next), after, n))
     out = sign * dist
-    return torch.where(segs.valid.any(-1, keepdim=True), out, torch.full_like(out, float("-inf")))
+    keep = segs.valid.any(-1, keepdim=True)
+    if open_ends:
+        keep = keep & ~(((t < 0) & ~pick(segs.has_prev)) | ((t > 1) & ~pick(segs.has_next)))
+    return torch.where(keep, out, torch.full_like(out, float("-inf")))
 
 
-def _box_offroad(pose: torch.Tensor, size: torch.Tensor, segs: EdgeSegments) -> torch.Tensor:
-    """Poses [R,...,4] (sizes [R,...,2]) -> the most off-road corner's signed distance [R,...] (segments per row R)."""
+def _box_offroad(pose: torch.Tensor, size: torch.Tensor, segs: EdgeSegments, side: torch.Tensor | None = None
+                 ) -> torch.Tensor:
+    """Poses [R,...,4] (sizes [R,...,2]) -> the most off-road corner's signed distance [R,...] (segments per row R).
+    ``side`` [R] (centre lines): +1 / -1 for an agent left / right of its line, 0 for none; the distance is then
+    how far the corner lies across the line from that side, and beyond a line's open ends nothing binds."""
     corners = box_corners(pose, size)  # [R,...,4,2]
     R = corners.shape[0]
-    d = signed_edge_distance(corners.reshape(R, -1, 2), segs)
+    d = signed_edge_distance(corners.reshape(R, -1, 2), segs, open_ends=side is not None)
+    if side is not None:
+        d = torch.where(torch.isfinite(d), d * side[:, None], d)
     return d.reshape(corners.shape[:-1]).amax(-1)
 
 
@@ -218,31 +240,44 @@ def _with_step(action: torch.Tensor, dh: torch.Tensor, scale: torch.Tensor,
 
 
 def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tensor, apply: torch.Tensor,
-                 segs, pivot: float = 0.0) -> torch.Tensor:
+                 segs, pivot: float = 0.0, lines: EdgeSegments | None = None) -> torch.Tensor:
     """The actions [R,N,4] with every ``apply`` [R,N] agent's step that would take its box further off the road
     replaced by the cheapest alternative that does not (see the module doc). ``segs``: :func:`road_edge_segments`
-    rows matching ``last_pose`` [R,N,4]. ``pivot``: where the alternatives may turn the box about, as a fraction of
-    its length behind the centre (0 = the centre only, as before).
+    rows matching ``last_pose`` [R,N,4] (None: no road edges). ``pivot``: where the alternatives may turn the box
+    about, as a fraction of its length behind the centre (0 = the centre only, as before). ``lines``: centre-line
+    segments of the same rows, kept from the side each agent is on (None: none).
 
     Cost: one centre-to-edge distance per agent; the box corners are only checked for agents whose centre is within
     reach of an edge this step (half the box diagonal + the step + ``REACH_MARGIN``)."""
-    if not bool(apply.any()) or not bool(segs.valid.any()):
+    kinds = [(g, sided) for g, sided in ((segs, False), (lines, True)) if g is not None and bool(g.valid.any())]
+    if not bool(apply.any()) or not kinds:
         return action
     size = size[..., :2]
     R, N = apply.shape
-    local = nearest_segments(last_pose[..., :2], segs, NEAREST_SEGMENTS)  # rows R*N
-    centre = signed_edge_distance(last_pose[..., :2].reshape(-1, 1, 2), local).reshape(R, N)
     reach = 0.5 * size.norm(dim=-1) + action[..., :2].norm(dim=-1) + REACH_MARGIN
-    near = apply & (centre.abs() <= reach)
+    near = torch.zeros_like(apply)
+    found = []
+    for g, sided in kinds:
+        local = nearest_segments(last_pose[..., :2], g, NEAREST_SEGMENTS)  # rows R*N
+        centre = signed_edge_distance(last_pose[..., :2].reshape(-1, 1, 2), local, open_ends=sided).reshape(R, N)
+        near |= apply & (centre.abs() <= reach)
+        found.append((local, centre, sided))
     if not bool(near.any()):
         return action
     r, n = near.nonzero(as_tuple=True)
-    rows = local.rows(r * N + n)  # each checked agent's nearest segments [F,k,...]
     a, lp, sz = action[r, n], last_pose[r, n], size[r, n]  # [F,4], [F,4], [F,2]
     both = torch.stack([lp, actions_to_world(lp, a)], dim=1)  # [F,2,4]
-    d = _box_offroad(both, sz[:, None].expand(-1, 2, -1), rows)  # [F,2]
-    allowed = d[:, 0].clamp(min=0.0)  # on the road: stay on it; off it: no further off
-    bad = d[:, 1] > allowed
+    checks = []  # per kind: each checked agent's nearest segments [F,k,...], its side (lines) and what it may reach
+    excess = torch.full_like(both[:, 0, 0], float("-inf"))  # how much further off than allowed the step goes [F]
+    for local, centre, sided in found:
+        rows = local.rows(r * N + n)
+        c = centre[r, n]
+        side = torch.where(torch.isfinite(c), -torch.sign(c), torch.zeros_like(c)) if sided else None
+        d = _box_offroad(both, sz[:, None].expand(-1, 2, -1), rows, side)  # [F,2]
+        allowed = d[:, 0].clamp(min=0.0)  # on the road (on its side): stay there; off it: no further off
+        checks.append((rows, side, allowed))
+        excess = torch.maximum(excess, d[:, 1] - allowed)
+    bad = excess > 0
     if not bool(bad.any()):
         return action
     f = bad.nonzero(as_tuple=True)[0]
@@ -270,8 +305,14 @@ def keep_on_road(last_pose: torch.Tensor, action: torch.Tensor, size: torch.Tens
     cost = torch.cat([cost, cost.new_full((F, 1), 100.0)], dim=1)
     cand = _with_step(a[f][:, None], dh, sca, arm)  # [F',C+1,4]
     cand_pose = actions_to_world(lp[f][:, None], cand)
-    dc = _box_offroad(cand_pose, sz[f][:, None].expand(-1, cand.shape[1], -1), rows.rows(f))
-    score = torch.where(dc <= allowed[f][:, None], cost, 1e6 + dc)  # allowed: cheapest; none: least far off
+    ok = torch.ones_like(cost, dtype=torch.bool)  # [F',C+1]: no kind's box further off than it allows
+    far = torch.full_like(cost, float("-inf"))  # the furthest off of the kinds
+    for rows, side, allowed in checks:
+        dc = _box_offroad(cand_pose, sz[f][:, None].expand(-1, cand.shape[1], -1), rows.rows(f),
+                          None if side is None else side[f])
+        ok &= dc <= allowed[f][:, None]
+        far = torch.maximum(far, dc)
+    score = torch.where(ok, cost, 1e6 + far)  # allowed: cheapest; none: least far off
     best = score.argmin(-1)
     out = action.clone()
     out[r[f], n[f]] = cand[torch.arange(len(f), device=action.device), best]

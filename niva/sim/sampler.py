@@ -37,7 +37,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from niva.data.features import NivaBatch, nearest_leader, take_agents
+from niva.data.features import NivaBatch, centre_line_token_mask, nearest_leader, take_agents
 from niva.data.scenario import AgentType
 from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, world_to_actions
 from niva.sim.road_guard import EdgeSegments, keep_on_road, road_edge_segments
@@ -73,6 +73,11 @@ class SamplerOptions:
     # with the safety gap: cap the speed so that braking at this many m/s^2 still stops at the gap behind a leader
     # braking as hard (``niva.model.actions.cap_to_gap``); 0 = only the last-moment cap.
     gap_brake: float = 0.0
+    # with the safety gap: only an agent whose heading is within this many degrees of the follower's is its leader;
+    # 180 = any agent in the straight corridor ahead (the rule as first measured). Why: on a curve, the straight
+    # corridor reaches into the oncoming lanes, and two oncoming cars that each take the other for their leader stop
+    # face to face for good (measured: a third of the vehicles stalled behind a stopped "leader" faced it).
+    gap_heading: float = 180.0
     # vehicles' / cyclists' steps never take their box further off the road than it is (niva.sim.road_guard); a
     # rule on top of the learned model like the safety gap, off = the model alone.
     road_guard: bool = False
@@ -80,6 +85,10 @@ class SamplerOptions:
     # of its length behind the centre (a car's rear axle: 0.3), so a car touching an edge can drive on along it;
     # 0 = the centre only (the rule as first measured). See niva.sim.road_guard.
     road_guard_pivot: float = 0.0
+    # vehicles' / cyclists' steps never take their box further across a solid yellow centre line than it is, from
+    # the side it is on (niva.sim.road_guard; the map's lines in the policy, else the scene's line tokens). Why: the
+    # model's lateral drift on curves crosses into the oncoming lanes, where it meets oncoming cars face to face.
+    centre_line_guard: bool = False
     # a pedestrian whose expected step (the model's mean, before noise) is slower than this many m/s stands still
     # instead of taking the noisy sample; 0 = off (the model alone). A rule like the two above: see `_hold_at_rest`.
     rest_speed: float = 0.0
@@ -97,6 +106,8 @@ class SamplerOptions:
             raise ValueError(f"road_guard_pivot must be in [0, 0.5] (of the box length), got {self.road_guard_pivot}")
         if not 0.0 <= self.noise_rho < 1.0:
             raise ValueError(f"noise_rho must be in [0, 1), got {self.noise_rho}")
+        if not 0.0 <= self.gap_heading <= 180.0:
+            raise ValueError(f"gap_heading must be in [0, 180] degrees, got {self.gap_heading}")
         if self.num_rollouts < 1 or self.num_steps < 1:
             raise ValueError(f"num_rollouts and num_steps must be >= 1, got {self.num_rollouts}, {self.num_steps}")
 
@@ -254,6 +265,7 @@ class SamplerState:
     full_draws: Draws | None = None  # the draws for all N agents (what a SampleResult reports)
     full_simulated: torch.Tensor | None = None  # [B*R, N]
     road_edges: EdgeSegments | None = None  # road-edge segments of the rows (niva.sim.road_guard), on first use
+    centre_lines: EdgeSegments | None = None  # solid yellow centre-line segments of the rows, the same
 
 
 def _repeat_rows(x: torch.Tensor, R: int) -> torch.Tensor:
@@ -426,13 +438,17 @@ class ClosedLoopSampler:
             action = self._hold_at_rest(pred, types, action)
         if model.kinematic_space and opt.safety_gap > 0:
             action = self._keep_gap(state, action)
-        if opt.road_guard:
-            if state.road_edges is None:
-                scenes = _rows(state.batch, slice(None, None, R))  # rows are scene-major: one per scene
+        if opt.road_guard or opt.centre_line_guard:
+            scenes = _rows(state.batch, slice(None, None, R))  # rows are scene-major: one per scene
+            if opt.road_guard and state.road_edges is None:
                 state = dataclasses.replace(state, road_edges=road_edge_segments(scenes).repeat_rows(R))
+            if opt.centre_line_guard and state.centre_lines is None:
+                lines = road_edge_segments(scenes, centre_line_token_mask).repeat_rows(R)
+                state = dataclasses.replace(state, centre_lines=lines)
             apply = is_kinematic(types) & state.simulated
-            action = keep_on_road(state.last_pose, action, state.batch.size, apply, state.road_edges,
-                                  pivot=opt.road_guard_pivot)
+            action = keep_on_road(state.last_pose, action, state.batch.size, apply,
+                                  state.road_edges if opt.road_guard else None, pivot=opt.road_guard_pivot,
+                                  lines=state.centre_lines if opt.centre_line_guard else None)
         if state.conditioning is not None and bool(state.conditioning.mask[:, :, k].any()):
             obs_pose = state.conditioning.pose[:, :, k]
             obs_action, _ = world_to_actions(torch.stack([state.last_pose, obs_pose], dim=2))
@@ -495,12 +511,15 @@ class ClosedLoopSampler:
 
     def _keep_gap(self, state: SamplerState, action: torch.Tensor) -> torch.Tensor:
         """Cap kinematic agents' longitudinal steps so the bumper gap to their leader stays >= ``safety_gap`` (and,
-        with ``gap_brake``, so that they can still stop there braking that hard)."""
-        has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size)
+        with ``gap_brake``, so that they can still stop there braking that hard). Leaders: within ``gap_heading``."""
+        opt = self.options
+        max_heading = None if opt.gap_heading >= 180.0 else math.radians(opt.gap_heading)
+        has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size,
+                                     max_heading=max_heading)
         has, gap, j = has[:, 0], gap[:, 0], j[:, 0]  # [BR, N]
         apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
-        return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, self.options.safety_gap,
-                          brake=self.options.gap_brake, dt=self.model.cfg.dt)
+        return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, opt.safety_gap,
+                          brake=opt.gap_brake, dt=self.model.cfg.dt)
 
     def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> SamplerState:
         """``state`` with signal rows t.. (held until the next update) set to the harness's states [B, L] of step t:

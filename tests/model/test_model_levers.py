@@ -349,6 +349,64 @@ def test_the_sampler_honours_gap_brake():
     assert path_length(crawl) < 0.95 * path_length(plain)
 
 
+def test_leader_heading_limit_drops_oncoming_agents_from_the_corridor():
+    from niva.data.features import nearest_leader
+
+    # agent 0 at the origin heading +x; agent 1 10 m ahead facing it (oncoming); agent 2 20 m ahead, 0.3 rad off +x
+    pose = torch.zeros(1, 3, 1, 4)
+    pose[0, 1, 0, 0], pose[0, 1, 0, 3] = 10.0, math.pi
+    pose[0, 2, 0, 0], pose[0, 2, 0, 3] = 20.0, 0.3
+    valid = torch.ones(1, 3, 1, dtype=torch.bool)
+    size = torch.tensor([[[4.0, 2.0, 1.5]] * 3])
+    has, gap, j = nearest_leader(pose, valid, size)
+    assert bool(has[0, 0, 0]) and int(j[0, 0, 0]) == 1 and float(gap[0, 0, 0]) == pytest.approx(6.0)
+    assert bool(has[0, 0, 1]) and int(j[0, 0, 1]) == 0  # the oncoming agent takes agent 0 for its leader
+    has, gap, j = nearest_leader(pose, valid, size, max_heading=math.radians(45.0))
+    assert int(j[0, 0, 0]) == 2 and float(gap[0, 0, 0]) == pytest.approx(16.0)  # the next one heading its way
+    assert not bool(has[0, 0, 1])
+    has, _, _ = nearest_leader(pose, valid, size, max_heading=math.radians(10.0))
+    assert not bool(has[0, 0, 0])  # 0.3 rad = 17 degrees off
+
+
+def test_gap_heading_is_a_sampling_default_of_the_checkpoint_and_an_override():
+    from niva.model.config import SAMPLING_FIELDS, ConfigError, NivaConfig
+    from niva.model.provenance import config_fingerprint
+    from niva.sim.niva_policy import NivaPolicy
+
+    assert "sample_gap_heading" in SAMPLING_FIELDS
+    cfg = NivaConfig.profile("cpu")
+    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_gap_heading=60.0))
+    assert "sample_gap_heading" not in cfg.replace(sample_gap_heading=180.0).hashed_fields()  # older caches
+    with pytest.raises(ConfigError, match="sample_gap_heading"):
+        cfg.replace(sample_gap_heading=200.0)
+    with pytest.raises(ValueError, match="gap_heading"):
+        SamplerOptions(gap_heading=-1.0)
+    model = tiny_model(action_space="kinematic")
+    model.cfg = model.cfg.replace(sample_safety_gap=2.0, sample_gap_heading=60.0)
+    assert NivaPolicy(model=model).options.gap_heading == 60.0
+    assert NivaPolicy(model=model, gap_heading=180.0).options.gap_heading == 180.0
+    assert NivaPolicy(model=model).describe()["gap_heading"] == 60.0
+    assert "gap_heading" not in NivaPolicy(model=model, gap_heading=180.0).describe()  # old rollout folders resume
+
+
+def test_the_sampler_honours_gap_heading():
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(2))
+    pose = batch.pose.clone()
+    pose[:, 1::2, :, 3] += math.pi  # every other agent turned about: oncoming agents in one another's corridors
+    batch = dataclasses.replace(batch, pose=pose)
+    # braking at 0.01 m/s^2: a crawl behind every leader, so the leaders the rule sees decide the ground covered
+    opts = SamplerOptions(num_rollouts=3, num_steps=12, noise="fresh", safety_gap=1.0, gap_brake=0.01)
+    any_heading = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    same_heading = ClosedLoopSampler(model, dataclasses.replace(opts, gap_heading=90.0)).sample(batch, [1, 2])
+    kin = (model.kinematic_mask(batch.agent_type) & any_heading.simulated)[:, None, :, None]
+
+    def path_length(res):
+        return float(((res.pose[..., 1:, :2] - res.pose[..., :-1, :2]).norm(dim=-1) * kin).sum())
+
+    assert path_length(same_heading) > 1.05 * path_length(any_heading)
+
+
 def test_safety_gap_option_never_closes_a_gap_below_the_minimum_more_than_the_free_model():
     from niva.data.features import nearest_leader
 

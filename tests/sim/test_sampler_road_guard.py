@@ -187,3 +187,122 @@ def test_off_by_default_and_a_sampling_field():
     from niva.model.config import SAMPLING_FIELDS
 
     assert "sample_road_guard" in SAMPLING_FIELDS  # changing it never changes the trained function's fingerprint
+
+
+# --- centre lines (SamplerOptions.centre_line_guard) ---------------------------------------------------------------
+# a solid yellow line along +x at y = 0 from x = -50 to 50, traffic on both sides
+LINE = EDGE
+
+
+def test_beyond_a_lines_open_end_nothing_is_divided():
+    beyond, alongside = torch.tensor([[[55.0, 1.0]]]), torch.tensor([[[45.0, -1.0]]])
+    assert math.isfinite(signed_edge_distance(beyond, LINE).item())  # an edge keeps its half-plane past the end
+    assert signed_edge_distance(beyond, LINE, open_ends=True).item() == -math.inf
+    assert signed_edge_distance(alongside, LINE, open_ends=True).item() == pytest.approx(1.0)
+
+
+def _corner_sides(pose: torch.Tensor) -> torch.Tensor:
+    """y of the box corners [4] (the line is y = 0)."""
+    from niva.sim.road_guard import box_corners
+
+    return box_corners(pose, SIZE[..., :2])[0, 0, :, 1]
+
+
+@pytest.mark.parametrize("y,heading,turn", [(1.6, -0.15, -0.05), (-1.6, 0.15, 0.05)])
+def test_a_step_across_a_centre_line_is_refused_from_either_side(y, heading, turn):
+    last = _pose(y, heading)
+    action = torch.tensor([[[2.5, 0.0, 0.0, turn]]])
+    side = math.copysign(1.0, y)
+    assert (side * _corner_sides(actions_to_world(last, action)) < -0.05).any()  # the sampled step crosses
+    out = keep_on_road(last, action, SIZE, torch.tensor([[True]]), None, lines=LINE)
+    assert not torch.equal(out, action)
+    assert (side * _corner_sides(actions_to_world(last, out)) >= -1e-6).all()  # every corner on its own side
+    assert out[0, 0, 0].item() > 1.0  # by steering along the line, not by stopping
+
+
+def test_a_turn_past_a_centre_lines_end_is_left_alone():
+    last = torch.tensor([[[53.0, 1.5, 0.0, -math.pi / 2]]])  # beyond the end, heading across its extension
+    action = torch.tensor([[[2.5, 0.0, 0.0, 0.0]]])
+    assert torch.equal(keep_on_road(last, action, SIZE, torch.tensor([[True]]), None, lines=LINE), action)
+
+
+def test_road_edges_and_centre_lines_are_kept_together():
+    # 2 m left of the line heading for it; a road edge at y = 4 on the other side: the step must satisfy both
+    edge = segments_from_polylines([torch.tensor([[50.0, 4.0], [-50.0, 4.0]])])  # road on its left: y < 4
+    last = _pose(2.0, -0.6)
+    action = torch.tensor([[[2.5, 0.0, 0.0, -0.05]]])
+    out = keep_on_road(last, action, SIZE, torch.tensor([[True]]), edge, lines=LINE)
+    after = actions_to_world(last, out)
+    assert (_corner_sides(after) >= -1e-6).all() and _box_offroad(after, SIZE[..., :2], edge).item() <= 0.0
+
+
+def _with_centre_line(proto):
+    from scenario_builder import feature
+    from waymo_open_dataset.protos import map_pb2
+
+    xs = [float(x) for x in range(-100, 201, 10)]
+    proto.map_features.append(feature(9, "road_line", [(x, 2.0) for x in xs],
+                                      type=map_pb2.RoadLine.TYPE_SOLID_DOUBLE_YELLOW))
+    return proto
+
+
+def test_full_map_centre_lines_equal_the_token_lines():
+    from niva.data.features import centre_line_token_mask
+
+    arr = scenario_from_proto(full_scenario())  # its one solid double yellow line: 20 m at y = 1.75
+    batch = collate([scene_features(arr, tiny_config())])
+    full = scene_edge_segments([arr.map], batch.origin, centre_lines=True)
+    tokens = road_edge_segments(batch, centre_line_token_mask)
+    assert abs((full.end - full.start).norm(dim=-1)[full.valid].sum().item() - 20.0) < 1e-3
+    probe = batch.pose[:, :, 10, :2]
+    assert torch.allclose(signed_edge_distance(probe, full), signed_edge_distance(probe, tokens), atol=1e-3)
+
+
+def test_the_sampler_keeps_vehicles_on_their_side_of_a_centre_line():
+    import dataclasses
+
+    from sampler_fixtures import batch_for, tiny_model
+    from scenario_builder import two_lane_scenario
+
+    from niva.data.features import centre_line_token_mask
+    from niva.sim.sampler import ClosedLoopSampler
+
+    model = tiny_model(action_space="kinematic")
+    arrays = [scenario_from_proto(_with_centre_line(two_lane_scenario(f"cl{i}", num_agents=4, seed=i)))
+              for i in range(2)]
+    batch = batch_for(model, arrays)
+    lines = road_edge_segments(batch, centre_line_token_mask)
+    assert lines.valid.any()
+    opts = SamplerOptions(num_rollouts=4, num_steps=30, noise="fresh", noise_scale=3.0)
+
+    def crossings(res) -> int:
+        B, R, N, T, _ = res.pose.shape
+        kin = (res.simulated & (batch.agent_type == 1))[:, None, :, None].expand(B, R, N, T)
+        y = res.pose[..., 1] - lines.start[:, None, None, None, 0, 1]  # the line: y = const in each scene
+        start = torch.sign(batch.pose[:, :, 10, 1] - lines.start[:, None, 0, 1])[:, None, :, None]
+        return int(((y * start < 0) & kin).sum())
+
+    free = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    kept = ClosedLoopSampler(model, dataclasses.replace(opts, centre_line_guard=True)).sample(batch, [1, 2])
+    assert crossings(free) > 0  # the untrained model at 3x its noise drives across
+    assert crossings(kept) == 0
+
+
+def test_centre_line_guard_is_off_by_default_a_sampling_field_and_an_override():
+    from sampler_fixtures import tiny_model
+
+    from niva.model.config import SAMPLING_FIELDS
+    from niva.model.provenance import config_fingerprint
+    from niva.sim.niva_policy import NivaPolicy
+
+    assert SamplerOptions().centre_line_guard is False and NivaConfig().sample_centre_line_guard is False
+    assert "sample_centre_line_guard" in SAMPLING_FIELDS
+    cfg = NivaConfig.profile("cpu")
+    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_centre_line_guard=True))
+    assert "sample_centre_line_guard" not in cfg.hashed_fields()
+    model = tiny_model(action_space="kinematic")
+    model.cfg = model.cfg.replace(sample_centre_line_guard=True)
+    assert NivaPolicy(model=model).options.centre_line_guard is True
+    assert NivaPolicy(model=model, centre_line_guard="false").options.centre_line_guard is False
+    assert NivaPolicy(model=model).describe()["centre_line_guard"] is True
+    assert "centre_line_guard" not in NivaPolicy(model=model, centre_line_guard="false").describe()
