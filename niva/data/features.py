@@ -43,6 +43,8 @@ _SUBTYPE_COUNT = {MapType.LANE: 4, MapType.ROAD_LINE: 9, MapType.ROAD_EDGE: 3}
 NUM_MAP_TOKEN_TYPES = 21
 AGENT_FEATURE_DIM = 11
 MAP_COORD_SCALE = 10.0  # m
+MPH = 0.44704  # m/s per mph
+SPEED_LIMIT_SCALE = 20.0  # m/s: a lane's speed limit in the map tokens (NivaConfig.speed_limit_features) / this
 SPEED_SCALE = 10.0  # m/s
 
 
@@ -227,14 +229,17 @@ def centre_line_token_mask(map_type: torch.Tensor, map_mask: torch.Tensor) -> to
     return line & map_mask
 
 
-def lane_features(pose: torch.Tensor, valid: torch.Tensor, map_pose: torch.Tensor, lanes: torch.Tensor) -> torch.Tensor:
+def lane_features(pose: torch.Tensor, valid: torch.Tensor, map_pose: torch.Tensor, lanes: torch.Tensor,
+                  speed: torch.Tensor | None = None) -> torch.Tensor:
     """Per agent-step lane-relative features [B,N,T,4] [choice beyond the paper, ``NivaConfig.lane_features``]: a
     found flag, the signed lateral offset from the nearest lane centre running the agent's way / 2 m, that lane's
     direction minus the heading / 0.5 rad, and the direction of the lane ~8-20 m ahead minus the heading / 0.5 rad
     (the curve or turn to come). Why: keeping to a lane is the first thing a closed loop must get right, and a
     small model finds the right one among its nearest map tokens only slowly; the numbers make it a feedback a
     controller would use. Lane tokens are ~7 m segments (``map_pose`` [B,M,3]: centre and direction; ``lanes``
-    [B,M] bool); computed identically for logged and simulated steps."""
+    [B,M] bool); computed identically for logged and simulated steps. ``speed`` [B,M] (the map tokens' speed-limit
+    column, ``NivaConfig.speed_limit_features``): a fifth feature, that lane's speed limit (the column's value, 0
+    where no lane is found) -> [B,N,T,5]."""
     B, N, T, _ = pose.shape
     x, y, h = pose[..., 0], pose[..., 1], pose[..., 3]  # [B,N,T]
     cx, cy, cd = (map_pose[:, None, None, :, k] for k in range(3))  # [B,1,1,M]
@@ -256,10 +261,13 @@ def lane_features(pose: torch.Tensor, valid: torch.Tensor, map_pose: torch.Tenso
     a_best, ja = a_score.min(-1)
     a_err = torch.where(torch.isfinite(a_best), dth.gather(-1, ja[..., None])[..., 0], err)
     zero = torch.zeros_like(off)
-    out = torch.stack([found.float(), torch.where(found, (off / 2.0).clamp(-2, 2), zero),
-                       torch.where(found, (err / 0.5).clamp(-3, 3), zero),
-                       torch.where(found | torch.isfinite(a_best), (a_err / 0.5).clamp(-3, 3), zero)], dim=-1)
-    return out * valid[..., None]
+    feats = [found.float(), torch.where(found, (off / 2.0).clamp(-2, 2), zero),
+             torch.where(found, (err / 0.5).clamp(-3, 3), zero),
+             torch.where(found | torch.isfinite(a_best), (a_err / 0.5).clamp(-3, 3), zero)]
+    if speed is not None:
+        limit = speed[:, None, None, :].expand(B, N, T, -1).gather(-1, j[..., None])[..., 0]
+        feats.append(torch.where(found, limit.to(off.dtype), zero))
+    return torch.stack(feats, dim=-1) * valid[..., None]
 
 
 # ----------------------------------------------------------------------------------------------- one scene
@@ -413,9 +421,11 @@ def scene_features(arr: ScenarioArrays, cfg: FeatureConfig) -> SceneFeatures:
             a[keep] for a in (centres, dirs, local, lengths, ttype, is_lane, fidx))
     map_pose = np.concatenate([centres, dirs[:, None]], axis=1).astype(np.float32).reshape(-1, 3)
     P2 = 2 * cfg.map_points_per_token
-    map_feat = np.concatenate(
-        [local.reshape(len(local), P2) / MAP_COORD_SCALE, lengths.reshape(-1, 1) / MAP_COORD_SCALE], axis=1
-    ).astype(np.float32)
+    columns = [local.reshape(len(local), P2) / MAP_COORD_SCALE, lengths.reshape(-1, 1) / MAP_COORD_SCALE]
+    if getattr(cfg, "speed_limit_features", False):  # NivaConfig.speed_limit_features: the lane's limit, last
+        limit = rmap.speed_limit_mph[fidx] * MPH / SPEED_LIMIT_SCALE if len(fidx) else np.zeros(0)
+        columns.append(np.where(is_lane, limit, 0.0).reshape(-1, 1))
+    map_feat = np.concatenate(columns, axis=1).astype(np.float32)
 
     # signals: stop point + direction of the controlled lane at the stop point
     sig = arr.signals

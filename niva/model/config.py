@@ -33,7 +33,7 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
                                   "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
-                                  "sample_centre_line_guard"})
+                                  "sample_centre_line_guard", "speed_limit_features"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -82,6 +82,11 @@ class NivaConfig:
     # [choice beyond the paper] add the nearest matching lane's lateral offset, heading error and the lane
     # direction ahead to every agent token (niva.data.features.lane_features). False = the paper's.
     lane_features: bool = False
+    # [choice beyond the paper] the lanes' speed limits (Scenario map LaneCenter.speed_limit_mph): a last column of
+    # every map token (0 off lanes) and, with the lane features, the nearest matching lane's limit on every agent
+    # token. Why: a driver's free-flow speed follows the posted limit, which the poses alone never show, so the model
+    # must guess over 8 s whether a car will speed up. False = the paper's map tokens (points and length only).
+    speed_limit_features: bool = False
     map_points_per_token: int = 8  # [choice] resampled points per map token (one polyline segment, ~7 m).
     max_map_tokens: int = 2048  # [choice] map tokens kept per scene (those nearest the agents' current positions).
     max_agents: int = 128  # [choice] tracks kept per scene in training (sim agents first, then nearest).

@@ -236,7 +236,8 @@ class AgentEncoder(nn.Module):
     def __init__(self, cfg: NivaConfig):
         super().__init__()
         self.type_emb = nn.Embedding(cfg.num_agent_types, 16)
-        extra = (CONTEXT_FEATURE_DIM if cfg.leader_features else 0) + (LANE_FEATURE_DIM if cfg.lane_features else 0)
+        lane_dim = LANE_FEATURE_DIM + int(cfg.speed_limit_features) if cfg.lane_features else 0
+        extra = (CONTEXT_FEATURE_DIM if cfg.leader_features else 0) + lane_dim
         self.mlp = MLP(16 + AGENT_FEATURE_DIM + extra, cfg.d_model, cfg.d_model)
 
     def forward(self, feats: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
@@ -251,7 +252,7 @@ class MapEncoder(nn.Module):
     def __init__(self, cfg: NivaConfig):
         super().__init__()
         self.type_emb = nn.Embedding(max(cfg.num_map_types, NUM_MAP_TOKEN_TYPES), 16)
-        self.mlp = MLP(16 + 2 * cfg.map_points_per_token + 1, cfg.d_model, cfg.d_model)
+        self.mlp = MLP(16 + 2 * cfg.map_points_per_token + 1 + int(cfg.speed_limit_features), cfg.d_model, cfg.d_model)
 
     def forward(self, feat: torch.Tensor, map_type: torch.Tensor) -> torch.Tensor:
         return self.mlp(torch.cat([self.type_emb(map_type), feat], dim=-1))
@@ -405,6 +406,7 @@ class SceneContext:
     agent_mask: torch.Tensor  # [B, N]
     sig_state: torch.Tensor | None = None  # [B, Ts, L] the states themselves (the leader features read them)
     lanes: torch.Tensor | None = None  # [B, M] bool: lane-centre tokens (the lane features read them)
+    lane_speed: torch.Tensor | None = None  # [B, M] the tokens' speed-limit column (cfg.speed_limit_features)
 
 
 @dataclass(frozen=True)
@@ -672,13 +674,14 @@ class Niva(nn.Module):
             sig_emb=sig_emb, sig_pose=batch.sig_pose, sig_valid=batch.sig_valid,
             size=batch.size, agent_type=batch.agent_type, agent_mask=batch.agent_mask, sig_state=batch.sig_state,
             lanes=lane_mask(batch.map_type, batch.map_mask),
+            lane_speed=batch.map_feat[..., -1] if self.cfg.speed_limit_features else None,
         )
 
     def _agent_tokens(self, pose, valid, ctx_size, agent_type, signals=None, t0: int = 0, lanes=None):
         """Tokens [B,N,T,D] of a pose sequence [B,N,T,4] (actions derived here, as in ``step``). ``signals``:
         ``(sig_pose [B,L,3], sig_state [B,Ts,L])`` and ``t0`` the absolute step of ``pose[:, :, 0]``, read by the
-        leader features (``cfg.leader_features``); ``lanes``: ``(map_pose [B,M,3], lane mask [B,M])`` for the lane
-        features (``cfg.lane_features``)."""
+        leader features (``cfg.leader_features``); ``lanes``: ``(map_pose [B,M,3], lane mask [B,M], speed-limit
+        column [B,M] or None)`` for the lane features (``cfg.lane_features``)."""
         actions, action_valid = world_to_actions(pose, valid)
         feats = agent_token_features(actions, action_valid, ctx_size[:, :, None, :], self.action_scale, self.cfg.dt)
         if self.cfg.leader_features:
@@ -693,7 +696,8 @@ class Niva(nn.Module):
         """``_agent_tokens`` of a whole batch (its own signal states)."""
         return self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type,
                                   (batch.sig_pose, batch.sig_state),
-                                  lanes=(batch.map_pose, lane_mask(batch.map_type, batch.map_mask)))
+                                  lanes=(batch.map_pose, lane_mask(batch.map_type, batch.map_mask),
+                                         batch.map_feat[..., -1] if self.cfg.speed_limit_features else None))
 
     # ------------------------------------------------------------------------------------------ neighbours
     def _map_neighbours(self, ctx: SceneContext, q_xy, q_step, k, candidates: MapCandidates | None = None):
@@ -878,7 +882,7 @@ class Niva(nn.Module):
         B, N, T, _ = pose.shape
         z_emb = self._z_emb(z)
         x, _, _ = self._agent_tokens(pose, valid, ctx.size, ctx.agent_type, (ctx.sig_pose, ctx.sig_state),
-                                     lanes=(ctx.map_pose, ctx.lanes))
+                                     lanes=(ctx.map_pose, ctx.lanes, ctx.lane_speed))
         time = torch.arange(T, device=x.device, dtype=x.dtype) * self.cfg.dt
         pose3 = pose[..., [0, 1, 3]]
         keys = None
@@ -917,7 +921,7 @@ class Niva(nn.Module):
         seq_valid = torch.stack([cache.last_valid, valid], dim=2)
         x, _, _ = self._agent_tokens(seq_pose, seq_valid, cache.ctx.size, cache.ctx.agent_type,
                                      (cache.ctx.sig_pose, cache.ctx.sig_state), t0=cache.t,
-                                     lanes=(cache.ctx.map_pose, cache.ctx.lanes))
+                                     lanes=(cache.ctx.map_pose, cache.ctx.lanes, cache.ctx.lane_speed))
         x = x[:, :, 1:]  # [B,N,1,D]
         pose3 = pose[:, :, None][..., [0, 1, 3]]
         time = torch.full((B, N, 1), t * cfg.dt, device=pose.device, dtype=x.dtype)

@@ -268,8 +268,8 @@ class SamplerState:
     centre_lines: EdgeSegments | None = None  # solid yellow centre-line segments of the rows, the same
 
 
-def _repeat_rows(x: torch.Tensor, R: int) -> torch.Tensor:
-    return x.repeat_interleave(R, dim=0)
+def _repeat_rows(x: torch.Tensor | None, R: int) -> torch.Tensor | None:
+    return None if x is None else x.repeat_interleave(R, dim=0)
 
 
 def simulated_first(simulated: torch.Tensor) -> torch.Tensor | None:

@@ -264,8 +264,38 @@ def test_lane_features_offset_heading_error_and_the_turn_ahead():
     assert float(other_way[0, 0, 0, 0]) == 0.0  # a lane running the other way is not the agent's
 
 
+def test_speed_limit_features_add_the_lanes_limit_to_map_tokens_and_lane_features():
+    from niva.data.features import MPH, SPEED_LIMIT_SCALE, collate, lane_features, lane_mask, scene_features
+
+    arr = scenarios(1)[0]  # two lanes posted at 25 mph, two road edges
+    plain = tiny_model(lane_features=True, action_space="kinematic")
+    on = tiny_model(lane_features=True, action_space="kinematic", speed_limit_features=True)
+    f0, f1 = scene_features(arr, plain.cfg), scene_features(arr, on.cfg)
+    assert f1.map_feat.shape[1] == f0.map_feat.shape[1] + 1
+    assert (f1.map_feat[:, :-1] == f0.map_feat).all()  # the paper's columns unchanged
+    lane = lane_mask(torch.as_tensor(f1.map_type)[None], torch.ones(1, len(f1.map_type), dtype=torch.bool))[0]
+    assert lane.any() and (~lane).any()
+    limit = 25.0 * MPH / SPEED_LIMIT_SCALE
+    assert torch.allclose(torch.as_tensor(f1.map_feat[:, -1])[lane], torch.tensor(limit))
+    assert (f1.map_feat[:, -1][~lane.numpy()] == 0).all()
+    b = collate([f1])
+    lf = lane_features(b.pose, b.valid, b.map_pose, lane_mask(b.map_type, b.map_mask), b.map_feat[..., -1])
+    assert lf.shape[-1] == 5
+    on_lane = lf[..., 0] > 0
+    assert on_lane.any() and torch.allclose(lf[..., 4][on_lane], torch.tensor(limit))
+    # honoured: the same weights predict differently when the posted limit changes
+    b2 = dataclasses.replace(b, map_feat=b.map_feat.clone())
+    b2.map_feat[..., -1] *= 2.0
+    with torch.no_grad():
+        loss1, _ = on(b)
+        loss2, _ = on(b2)
+    assert float(loss1) != float(loss2)
+    assert on.map_encoder.mlp.fc1.in_features == plain.map_encoder.mlp.fc1.in_features + 1
+
+
 @pytest.mark.parametrize("changes", [dict(leader_features=True),
-                                     dict(leader_features=True, lane_features=True, action_space="kinematic")])
+                                     dict(leader_features=True, lane_features=True, action_space="kinematic"),
+                                     dict(lane_features=True, speed_limit_features=True, action_space="kinematic")])
 def test_context_features_cached_equals_reencoding(changes):
     model = tiny_model(**changes)
     batch = batch_for(model, scenarios(2))
