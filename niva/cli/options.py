@@ -57,7 +57,7 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
 _NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
-                 "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard", "gap_curved", "noise_shared",
+                 "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard", "gap_curved",
                  "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
@@ -75,10 +75,6 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise-rho", type=correlation, default=None, metavar="RHO",
                    help="fresh noise: correlate the steps' noise, AR(1) with lag-one correlation RHO in [0, 1) "
                         "(0 = independent; default: the checkpoint's sample_noise_rho)")
-    g.add_argument("--noise-shared", type=float_between(0.0, 1.0, "a share of the variance"), default=None,
-                   metavar="S", help="fresh noise: the share S of each step's first noise component (speed change) "
-                        "common to all agents of a rollout (0 = independent; default: the checkpoint's "
-                        "sample_noise_shared)")
     g.add_argument("--noise-scale", type=float, default=None, metavar="T",
                    help="sampling temperature: the noise is multiplied by T (default: the checkpoint's)")
     g.add_argument("--constraints", choices=("true", "false"), default=None,

@@ -24,7 +24,7 @@ from niva.errors import NivaError
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
                              "sample_road_guard", "sample_rest_speed", "sample_gap_brake",
                              "sample_noise_rho", "sample_road_guard_pivot", "sample_gap_heading",
-                             "sample_centre_line_guard", "sample_gap_curved", "sample_noise_shared"})
+                             "sample_centre_line_guard", "sample_gap_curved"})
 
 
 
@@ -33,8 +33,7 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
                                   "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
-                                  "sample_centre_line_guard", "speed_limit_features", "sample_gap_curved",
-                                  "sample_noise_shared"})
+                                  "sample_centre_line_guard", "speed_limit_features", "sample_gap_curved"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -114,9 +113,6 @@ class NivaConfig:
     # [choice beyond the paper] fresh noise: lag-one correlation of the steps' nu (AR(1), standard normal at every
     # step; 0 = independent steps; niva.sim.sampler.ar1_noise).
     sample_noise_rho: float = 0.0
-    # [choice beyond the paper] fresh noise: the share of each step's first noise component common to all agents of
-    # a rollout (niva.sim.sampler.SamplerOptions.noise_shared); 0 = independent agents.
-    sample_noise_shared: float = 0.0
     # [choice beyond the paper] displacement space only: project each sampled step of a vehicle / cyclist onto the
     # motion constraints of the kinematic space (no slip, bounded curvature, no reversing beyond jitter).
     sample_constraints: bool = False
@@ -207,8 +203,6 @@ class NivaConfig:
                               f"{self.sample_road_guard_pivot}")
         if not 0.0 <= self.sample_noise_rho < 1.0:
             raise ConfigError(f"sample_noise_rho must be in [0, 1), got {self.sample_noise_rho}")
-        if not 0.0 <= self.sample_noise_shared <= 1.0:
-            raise ConfigError(f"sample_noise_shared must be in [0, 1], got {self.sample_noise_shared}")
         if not 0.0 <= self.sample_gap_heading <= 180.0:
             raise ConfigError(f"sample_gap_heading must be in [0, 180] degrees, got {self.sample_gap_heading}")
         if self.estep_goal_weight < 0:

@@ -60,7 +60,6 @@ class NivaPolicy(Policy):
                  gap_brake: float | None = None, noise_rho: float | None = None,
                  road_guard_pivot: float | None = None, gap_heading: float | None = None,
                  centre_line_guard: bool | str | None = None, gap_curved: bool | str | None = None,
-                 noise_shared: float | None = None,
                  intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
@@ -85,9 +84,7 @@ class NivaPolicy(Policy):
                                       gap_heading=float(cfg.sample_gap_heading if gap_heading is None else gap_heading),
                                       centre_line_guard=(cfg.sample_centre_line_guard if centre_line_guard is None
                                                          else _flag(centre_line_guard)),
-                                      gap_curved=cfg.sample_gap_curved if gap_curved is None else _flag(gap_curved),
-                                      noise_shared=float(cfg.sample_noise_shared if noise_shared is None
-                                                         else noise_shared))
+                                      gap_curved=cfg.sample_gap_curved if gap_curved is None else _flag(gap_curved))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -191,8 +188,6 @@ class NivaPolicy(Policy):
             out["centre_line_guard"] = True
         if opt.safety_gap > 0 and opt.gap_curved:  # the same
             out["gap_curved"] = True
-        if opt.noise_shared > 0:  # the same
-            out["noise_shared"] = opt.noise_shared
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}
         if self.aggressiveness:

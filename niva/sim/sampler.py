@@ -62,12 +62,6 @@ class SamplerOptions:
     # fixed vector. Why: independent draws of the speed change make a fast-jittering random walk of the speed;
     # correlated ones make slower, wider speed profiles over the 8 s (see `ar1_noise`).
     noise_rho: float = 0.0
-    # fresh noise only: this share of the variance of each step's first noise component (a vehicle's speed change;
-    # a pedestrian's step forward) is common to all agents of a rollout, the rest their own; still standard normal
-    # for every agent, so each agent's own distribution is the model's. 0 = independent agents (the model's joint).
-    # Why measured: the official minADE takes the best rollout of the whole scene, which rewards rollouts whose
-    # agents are all about as fast as the log at once; a shared share makes rollouts jointly faster or slower.
-    noise_shared: float = 0.0
     # displacement space: project vehicles' / cyclists' sampled steps onto the kinematic motion constraints (no slip,
     # bounded curvature, no reversing beyond jitter; niva.model.actions.kinematic_action). The kinematic action
     # space always has them.
@@ -116,8 +110,6 @@ class SamplerOptions:
             raise ValueError(f"road_guard_pivot must be in [0, 0.5] (of the box length), got {self.road_guard_pivot}")
         if not 0.0 <= self.noise_rho < 1.0:
             raise ValueError(f"noise_rho must be in [0, 1), got {self.noise_rho}")
-        if not 0.0 <= self.noise_shared <= 1.0:
-            raise ValueError(f"noise_shared must be in [0, 1], got {self.noise_shared}")
         if not 0.0 <= self.gap_heading <= 180.0:
             raise ValueError(f"gap_heading must be in [0, 180] degrees, got {self.gap_heading}")
         if self.num_rollouts < 1 or self.num_steps < 1:
@@ -212,10 +204,6 @@ def draw_factors(model, agent_counts: list[int], n_pad: int, seeds: list[int] | 
         nu = torch.randn(R, n, Da, generator=g) if options.noise == "fixed" else torch.randn(R, T, n, Da, generator=g)
         if options.noise == "fresh" and options.noise_rho > 0:
             nu = ar1_noise(nu, options.noise_rho)
-        if options.noise == "fresh" and options.noise_shared > 0:  # drawn last: the draws before stay as they were
-            common = torch.randn(R, T, 1, generator=g)
-            s = options.noise_shared
-            nu[..., 0] = math.sqrt(s) * common + math.sqrt(1.0 - s) * nu[..., 0]
         pad = n_pad - n
         zs.append(torch.nn.functional.pad(z, (0, pad)))
         bs.append(torch.nn.functional.pad(b, (0, 0, 0, pad)))

@@ -203,37 +203,3 @@ def test_never_simulated_agents_are_dropped_without_changing_anything(model, bat
     torch.testing.assert_close(dropped.pose, every_agent.pose, atol=1e-4, rtol=0)
     assert torch.equal(dropped.simulated, every_agent.simulated)
     assert torch.equal(dropped.intention, every_agent.intention)
-
-
-def test_noise_shared_makes_the_agents_first_component_common_and_keeps_each_standard_normal(model):
-    fresh = SamplerOptions(num_rollouts=400, num_steps=6, noise="fresh")
-    d0 = draw_factors(model, [3, 5], 5, [1, 2], fresh)
-    d1 = draw_factors(model, [3, 5], 5, [1, 2], dataclasses.replace(fresh, noise_shared=0.8))
-    assert torch.equal(d0.intention, d1.intention) and torch.equal(d0.style, d1.style)
-    assert torch.equal(d0.noise[..., 1:], d1.noise[..., 1:])  # only the first component changes
-    first = d1.noise[1, :, :, :, 0]  # scene 2: [R, T, 5 agents]
-    corr = torch.corrcoef(first.reshape(-1, 5).T)
-    off = corr[~torch.eye(5, dtype=torch.bool)]
-    assert float(off.min()) > 0.7 and float(off.max()) < 0.9  # 0.8 of the variance shared
-    assert abs(float(first.std()) - 1.0) < 0.05  # each agent's marginal stays standard normal
-    indep = torch.corrcoef(d0.noise[1, :, :, :, 0].reshape(-1, 5).T)[~torch.eye(5, dtype=torch.bool)]
-    assert float(indep.abs().max()) < 0.1
-    with pytest.raises(ValueError, match="noise_shared"):
-        SamplerOptions(noise_shared=1.5)
-
-
-def test_noise_shared_is_a_sampling_default_of_the_checkpoint_and_an_override():
-    from niva.model.config import SAMPLING_FIELDS, NivaConfig
-    from niva.model.provenance import config_fingerprint
-    from niva.sim.niva_policy import NivaPolicy
-
-    assert "sample_noise_shared" in SAMPLING_FIELDS
-    cfg = NivaConfig.profile("cpu")
-    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_noise_shared=0.5))
-    assert "sample_noise_shared" not in cfg.hashed_fields()
-    m = tiny_model()
-    m.cfg = m.cfg.replace(sample_noise="fresh", sample_noise_shared=0.5)
-    assert NivaPolicy(model=m).options.noise_shared == 0.5
-    assert NivaPolicy(model=m, noise_shared=0.0).options.noise_shared == 0.0
-    assert NivaPolicy(model=m).describe()["noise_shared"] == 0.5
-    assert "noise_shared" not in NivaPolicy(model=m, noise_shared=0.0).describe()
