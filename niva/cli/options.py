@@ -57,7 +57,7 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
 _NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
-                 "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard", "gap_curved",
+                 "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard",
                  "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
@@ -90,9 +90,6 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
                    help="with the safety gap: only agents heading within DEG degrees of the follower's heading are "
                         "its leader (180 = any agent in the corridor ahead; default: the checkpoint's "
                         "sample_gap_heading)")
-    g.add_argument("--gap-curved", choices=("true", "false"), default=None,
-                   help="with the safety gap: the corridor ahead bends with the follower's curvature (default: the "
-                        "checkpoint's sample_gap_curved)")
     g.add_argument("--road-guard", choices=("true", "false"), default=None,
                    help="vehicle/cyclist steps never take the box further off the road (niva.sim.road_guard; "
                         "default: the checkpoint's sample_road_guard)")

@@ -114,15 +114,13 @@ LEADER_RANGE = 60.0  # m ahead that a leader or a stop line is looked for
 RED_STATES = (1, 2, 4, 5, 7, 8)  # TrafficSignalLaneState: ARROW_STOP/CAUTION, STOP, CAUTION, FLASHING_STOP/CAUTION
 
 
-def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor, max_heading: float | None = None,
-                   curvature: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor, max_heading: float | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The nearest valid agent ahead in each agent's corridor at each step: ``(has [B,T,N], bumper gap [B,T,N] in
     m, leader index [B,T,N])`` for poses [B,N,T,4], ``valid`` [B,N,T], ``size`` [B,N,3] (length, width, height).
     Ahead: 0 < longitudinal offset < ``LEADER_RANGE`` in the agent's frame, lateral offset under half the two
     widths + 0.3 m. ``max_heading`` (rad): only agents whose heading differs from the agent's by at most this
-    count (None = any heading; the model's features use any). ``curvature`` [B,T,N] (1/m, left positive): the
-    corridor bends with it, the lateral offset measured from the arc ``curvature * x^2 / 2`` instead of the straight
-    line ahead (None = straight, as the features)."""
+    count (None = any heading; the model's features use any)."""
     B, N, T, _ = pose.shape
     h = pose[..., 3]
     xt, yt = pose[..., 0].transpose(1, 2), pose[..., 1].transpose(1, 2)
@@ -131,8 +129,6 @@ def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor, 
     ct, st = torch.cos(h).transpose(1, 2)[..., None], torch.sin(h).transpose(1, 2)[..., None]
     lx = ct * dx + st * dy
     ly = -st * dx + ct * dy
-    if curvature is not None:
-        ly = ly - 0.5 * curvature[..., None] * lx * lx
     width, length = size[..., 1], size[..., 0]  # [B,N]
     corridor = 0.5 * (width[:, None, :, None] + width[:, None, None, :]) + 0.3
     vt = valid.transpose(1, 2)

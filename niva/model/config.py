@@ -24,7 +24,7 @@ from niva.errors import NivaError
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
                              "sample_road_guard", "sample_rest_speed", "sample_gap_brake",
                              "sample_noise_rho", "sample_road_guard_pivot", "sample_gap_heading",
-                             "sample_centre_line_guard", "sample_gap_curved"})
+                             "sample_centre_line_guard"})
 
 
 
@@ -33,7 +33,7 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
                                   "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
-                                  "sample_centre_line_guard", "speed_limit_features", "sample_gap_curved"})
+                                  "sample_centre_line_guard", "speed_limit_features"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -126,9 +126,6 @@ class NivaConfig:
     # [choice beyond the paper] with the safety gap: the largest heading difference (degrees) at which an agent
     # ahead counts as the leader; 180 = any agent in the straight corridor (niva.sim.sampler.SamplerOptions).
     sample_gap_heading: float = 180.0
-    # [choice beyond the paper] with the safety gap: the corridor ahead bends with the follower's curvature
-    # (niva.sim.sampler.SamplerOptions.gap_curved); False = straight ahead, as first measured.
-    sample_gap_curved: bool = False
     # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further off the road than it is
     # (niva.sim.road_guard). A rule, not learned: measured as a lever; False = the learned model alone.
     sample_road_guard: bool = False

@@ -59,7 +59,7 @@ class NivaPolicy(Policy):
                  safety_gap: float | None = None, road_guard: bool | str | None = None, rest_speed: float | None = None,
                  gap_brake: float | None = None, noise_rho: float | None = None,
                  road_guard_pivot: float | None = None, gap_heading: float | None = None,
-                 centre_line_guard: bool | str | None = None, gap_curved: bool | str | None = None,
+                 centre_line_guard: bool | str | None = None,
                  intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
@@ -83,8 +83,7 @@ class NivaPolicy(Policy):
                                                              else road_guard_pivot),
                                       gap_heading=float(cfg.sample_gap_heading if gap_heading is None else gap_heading),
                                       centre_line_guard=(cfg.sample_centre_line_guard if centre_line_guard is None
-                                                         else _flag(centre_line_guard)),
-                                      gap_curved=cfg.sample_gap_curved if gap_curved is None else _flag(gap_curved))
+                                                         else _flag(centre_line_guard)))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -186,8 +185,6 @@ class NivaPolicy(Policy):
             out["gap_heading"] = opt.gap_heading
         if opt.centre_line_guard:  # the same
             out["centre_line_guard"] = True
-        if opt.safety_gap > 0 and opt.gap_curved:  # the same
-            out["gap_curved"] = True
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}
         if self.aggressiveness:

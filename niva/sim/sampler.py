@@ -78,10 +78,6 @@ class SamplerOptions:
     # corridor reaches into the oncoming lanes, and two oncoming cars that each take the other for their leader stop
     # face to face for good (measured: a third of the vehicles stalled behind a stopped "leader" faced it).
     gap_heading: float = 180.0
-    # with the safety gap: the corridor ahead bends with the curvature of the follower's sampled step (its heading
-    # change per metre) instead of running straight. Why: on a curve the straight corridor reaches into the
-    # neighbouring lane, so a car beside the follower, one lane over, 20-40 m on, is taken for its leader.
-    gap_curved: bool = False
     # vehicles' / cyclists' steps never take their box further off the road than it is (niva.sim.road_guard); a
     # rule on top of the learned model like the safety gap, off = the model alone.
     road_guard: bool = False
@@ -518,12 +514,8 @@ class ClosedLoopSampler:
         with ``gap_brake``, so that they can still stop there braking that hard). Leaders: within ``gap_heading``."""
         opt = self.options
         max_heading = None if opt.gap_heading >= 180.0 else math.radians(opt.gap_heading)
-        curvature = None
-        if opt.gap_curved:  # the curvature of the step the model chose (kinematic: heading change per metre)
-            dx = action[..., 0]
-            curvature = torch.where(dx > 0.05, action[..., 3] / dx.clamp(min=0.05), torch.zeros_like(dx))[:, None]
         has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size,
-                                     max_heading=max_heading, curvature=curvature)
+                                     max_heading=max_heading)
         has, gap, j = has[:, 0], gap[:, 0], j[:, 0]  # [BR, N]
         apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
         return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, opt.safety_gap,

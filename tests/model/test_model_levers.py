@@ -398,48 +398,6 @@ def test_leader_heading_limit_drops_oncoming_agents_from_the_corridor():
     assert not bool(has[0, 0, 0])  # 0.3 rad = 17 degrees off
 
 
-def test_a_curved_corridor_finds_the_leader_round_the_bend_and_not_the_car_one_lane_over():
-    from niva.data.features import nearest_leader
-
-    # agent 0 at the origin heading +x on a left bend of radius 50 m; agent 1 on that bend 20 m on (4 m to the left
-    # of the straight line ahead); agent 2 straight ahead 20 m on, i.e. one lane off the bend
-    pose = torch.zeros(1, 3, 1, 4)
-    pose[0, 1, 0, :2] = torch.tensor([20.0, 4.0])
-    pose[0, 2, 0, :2] = torch.tensor([20.5, 0.0])
-    valid = torch.ones(1, 3, 1, dtype=torch.bool)
-    size = torch.tensor([[[4.0, 2.0, 1.5]] * 3])
-    _, _, j = nearest_leader(pose, valid, size)
-    assert int(j[0, 0, 0]) == 2  # straight: the car one lane over
-    bend = torch.tensor([[[0.02, 0.0, 0.0]]])  # [B, T, N] 1/m
-    has, gap, j = nearest_leader(pose, valid, size, curvature=bend)
-    assert bool(has[0, 0, 0]) and int(j[0, 0, 0]) == 1 and float(gap[0, 0, 0]) == pytest.approx(16.0)
-    has, _, _ = nearest_leader(pose, valid, size, curvature=-bend)  # bending right: neither is ahead
-    assert not bool(has[0, 0, 0])
-
-
-def test_gap_curved_is_a_sampling_default_and_the_sampler_honours_it():
-    from niva.model.config import SAMPLING_FIELDS, NivaConfig
-    from niva.model.provenance import config_fingerprint
-    from niva.sim.niva_policy import NivaPolicy
-
-    assert "sample_gap_curved" in SAMPLING_FIELDS
-    cfg = NivaConfig.profile("cpu")
-    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_gap_curved=True))
-    assert "sample_gap_curved" not in cfg.hashed_fields()
-    model = tiny_model(action_space="kinematic")
-    model.cfg = model.cfg.replace(sample_safety_gap=2.0, sample_gap_curved=True)
-    assert NivaPolicy(model=model).options.gap_curved is True
-    assert NivaPolicy(model=model, gap_curved="false").options.gap_curved is False
-    assert NivaPolicy(model=model).describe()["gap_curved"] is True
-    assert "gap_curved" not in NivaPolicy(model=model, gap_curved="false").describe()
-    batch = batch_for(model, scenarios(2))
-    opts = SamplerOptions(num_rollouts=3, num_steps=12, noise="fresh", noise_scale=3.0, safety_gap=1.0,
-                          gap_brake=0.01)
-    straight = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
-    curved = ClosedLoopSampler(model, dataclasses.replace(opts, gap_curved=True)).sample(batch, [1, 2])
-    assert not torch.equal(straight.pose, curved.pose)  # the untrained model's steps bend: other leaders bind
-
-
 def test_gap_heading_is_a_sampling_default_of_the_checkpoint_and_an_override():
     from niva.model.config import SAMPLING_FIELDS, ConfigError, NivaConfig
     from niva.model.provenance import config_fingerprint
