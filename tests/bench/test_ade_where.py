@@ -3,22 +3,12 @@ gap_where stall reason "before a stop line" read from the logged signal states."
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
-BENCH = Path(__file__).resolve().parents[2] / "bench"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from bench_fixtures import load_bench
 
 
 def _log_heading_north() -> torch.Tensor:
@@ -28,7 +18,7 @@ def _log_heading_north() -> torch.Tensor:
 
 
 def test_an_error_ahead_of_the_log_is_along_track_and_one_beside_it_cross_track():
-    ade_where = _load("ade_where")
+    ade_where = load_bench("ade_where")
     log = _log_heading_north()
     ahead, beside = log.clone(), log.clone()
     ahead[11:, 1] += 2.0  # 2 m further up the road: too fast
@@ -42,7 +32,7 @@ def test_an_error_ahead_of_the_log_is_along_track_and_one_beside_it_cross_track(
 
 
 def test_only_the_logs_valid_future_steps_count():
-    ade_where = _load("ade_where")
+    ade_where = load_bench("ade_where")
     log = _log_heading_north()
     sim = log.clone()
     sim[11:51, 1] += 1.0
@@ -54,7 +44,7 @@ def test_only_the_logs_valid_future_steps_count():
 
 
 def test_total_turn_is_the_wrapped_heading_change_over_the_future():
-    ade_where = _load("ade_where")
+    ade_where = load_bench("ade_where")
     heading = torch.zeros(2, 91, dtype=torch.float64)
     heading[0, 10:] = torch.linspace(3.0, 3.0 + math.pi / 2, 81, dtype=torch.float64)  # a left turn across +-pi
     valid = torch.ones(2, 91, dtype=torch.bool)
@@ -65,7 +55,7 @@ def test_total_turn_is_the_wrapped_heading_change_over_the_future():
 def test_a_stalled_vehicle_is_put_down_to_the_stop_line_ahead_and_its_logged_light():
     from niva.data.scenario import TrafficSignals
 
-    gap_where = _load("gap_where")
+    gap_where = load_bench("gap_where")
     state = np.full((91, 2), 6, dtype=np.int8)  # GO
     state[:50, 0] = 4  # lane 0 red until step 50
     signals = TrafficSignals(lane_id=np.array([1, 2]), state=state,
@@ -80,7 +70,7 @@ def test_a_stalled_vehicle_is_put_down_to_the_stop_line_ahead_and_its_logged_lig
 def test_a_stop_is_put_down_to_the_leader_at_the_gap_split_by_what_the_leader_does_in_the_log():
     from niva.data.scenario import TrafficSignals
 
-    gap_where = _load("gap_where")
+    gap_where = load_bench("gap_where")
     A, N, T = 2, 2, 91  # rollout 0 is the log
     pose = torch.zeros(A, N, T, 4, dtype=torch.float64)
     pose[:, 1, :, 0] = 7.0  # agent 1 stands 7 m ahead of agent 0, both facing +x

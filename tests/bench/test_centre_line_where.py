@@ -3,23 +3,12 @@ is not."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
-
-BENCH = Path(__file__).resolve().parents[2] / "bench"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from bench_fixtures import load_bench
 
 
 def test_crossing_a_line_is_counted_and_running_beside_it_or_past_its_end_is_not():
-    cl = _load("centre_line_where")
+    cl = load_bench("centre_line_where")
     line = np.array([[[0.0, 0.0], [50.0, 0.0]]])  # y = 0 from x = 0 to 50
     x = np.linspace(0.0, 40.0, 20)  # no vertex exactly on the line (a proper crossing is counted)
     across = np.stack([x, 2.0 - 0.1 * x], -1)  # from y = 2 to y = -2
@@ -31,14 +20,11 @@ def test_crossing_a_line_is_counted_and_running_beside_it_or_past_its_end_is_not
 
 
 def test_centre_lines_are_the_solid_yellow_road_lines_of_the_map():
-    import sys
-
-    sys.path.insert(0, str(BENCH.parents[0] / "tests"))
     from scenario_builder import full_scenario
 
     from niva.data.scenario import scenario_from_proto
 
-    cl = _load("centre_line_where")
+    cl = load_bench("centre_line_where")
     segs = cl.centre_lines(scenario_from_proto(full_scenario()).map)  # its one solid double yellow: 20 m at y = 1.75
     assert segs.shape[1:] == (2, 2)
     assert np.isclose(np.linalg.norm(segs[:, 1] - segs[:, 0], axis=-1).sum(), 20.0, atol=1e-3)

@@ -3,19 +3,12 @@ each variant's own evaluation returned (not from a store path the script guesses
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
-
-LEVERS = Path(__file__).resolve().parents[2] / "bench" / "levers.py"
+from bench_fixtures import load_bench
 
 
 def _levers():
-    spec = importlib.util.spec_from_file_location("bench_levers", LEVERS)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("levers")
 
 
 def _records(realism: list[float], ade: list[float]) -> list[dict]:

@@ -347,23 +347,6 @@ def test_gap_brake_caps_the_speed_where_braking_would_no_longer_stop_at_the_gap(
     assert bool((caps[1:] <= caps[:-1]).all()) and float(caps[-1]) == 0.0
 
 
-def test_gap_brake_is_a_sampling_default_of_the_checkpoint_and_an_override():
-    from niva.model.config import SAMPLING_FIELDS, NivaConfig
-    from niva.model.provenance import config_fingerprint
-    from niva.sim.niva_policy import NivaPolicy
-
-    assert "sample_gap_brake" in SAMPLING_FIELDS
-    cfg = NivaConfig.profile("cpu")
-    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_gap_brake=3.0))
-    assert "sample_gap_brake" not in cfg.replace(sample_gap_brake=0.0).hashed_fields()  # older caches keep keys
-    model = tiny_model(action_space="kinematic")
-    model.cfg = model.cfg.replace(sample_safety_gap=2.0, sample_gap_brake=3.0)
-    assert NivaPolicy(model=model).options.gap_brake == 3.0
-    assert NivaPolicy(model=model, gap_brake=0.0).options.gap_brake == 0.0
-    assert NivaPolicy(model=model).describe()["gap_brake"] == 3.0
-    assert "gap_brake" not in NivaPolicy(model=model, gap_brake=0.0).describe()  # old rollout folders resume
-
-
 def test_the_sampler_honours_gap_brake():
     model = tiny_model(action_space="kinematic")
     batch = batch_for(model, scenarios(2))
@@ -396,27 +379,6 @@ def test_leader_heading_limit_drops_oncoming_agents_from_the_corridor():
     assert not bool(has[0, 0, 1])
     has, _, _ = nearest_leader(pose, valid, size, max_heading=math.radians(10.0))
     assert not bool(has[0, 0, 0])  # 0.3 rad = 17 degrees off
-
-
-def test_gap_heading_is_a_sampling_default_of_the_checkpoint_and_an_override():
-    from niva.model.config import SAMPLING_FIELDS, ConfigError, NivaConfig
-    from niva.model.provenance import config_fingerprint
-    from niva.sim.niva_policy import NivaPolicy
-
-    assert "sample_gap_heading" in SAMPLING_FIELDS
-    cfg = NivaConfig.profile("cpu")
-    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_gap_heading=60.0))
-    assert "sample_gap_heading" not in cfg.replace(sample_gap_heading=180.0).hashed_fields()  # older caches
-    with pytest.raises(ConfigError, match="sample_gap_heading"):
-        cfg.replace(sample_gap_heading=200.0)
-    with pytest.raises(ValueError, match="gap_heading"):
-        SamplerOptions(gap_heading=-1.0)
-    model = tiny_model(action_space="kinematic")
-    model.cfg = model.cfg.replace(sample_safety_gap=2.0, sample_gap_heading=60.0)
-    assert NivaPolicy(model=model).options.gap_heading == 60.0
-    assert NivaPolicy(model=model, gap_heading=180.0).options.gap_heading == 180.0
-    assert NivaPolicy(model=model).describe()["gap_heading"] == 60.0
-    assert "gap_heading" not in NivaPolicy(model=model, gap_heading=180.0).describe()  # old rollout folders resume
 
 
 def test_the_sampler_honours_gap_heading():

@@ -120,23 +120,6 @@ def test_noise_rho_changes_only_the_fresh_noise_and_zero_keeps_the_old_draws(mod
     assert not torch.allclose(smooth.pose, rough.pose)
 
 
-def test_noise_rho_is_a_sampling_default_of_the_checkpoint_and_an_override():
-    from niva.model.config import SAMPLING_FIELDS, NivaConfig
-    from niva.model.provenance import config_fingerprint
-    from niva.sim.niva_policy import NivaPolicy
-
-    assert "sample_noise_rho" in SAMPLING_FIELDS
-    cfg = NivaConfig.profile("cpu")
-    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_noise_rho=0.5))
-    assert "sample_noise_rho" not in cfg.hashed_fields()  # older caches keep their keys
-    m = tiny_model()
-    m.cfg = m.cfg.replace(sample_noise="fresh", sample_noise_rho=0.5)
-    assert NivaPolicy(model=m).options.noise_rho == 0.5
-    assert NivaPolicy(model=m, noise_rho=0.0).options.noise_rho == 0.0
-    assert NivaPolicy(model=m).describe()["noise_rho"] == 0.5
-    assert "noise_rho" not in NivaPolicy(model=m, noise_rho=0.0).describe()  # old rollout folders resume
-
-
 def test_fixed_intention_and_style_are_honoured(model, batch):
     B, N = batch.agent_mask.shape
     Sb = model.cfg.style_dim

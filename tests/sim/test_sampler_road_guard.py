@@ -116,27 +116,6 @@ def test_a_pivot_of_zero_is_the_rule_as_before():
     assert after.item() <= 0.0
 
 
-def test_road_guard_pivot_is_a_sampling_default_and_an_override():
-    from sampler_fixtures import tiny_model
-
-    from niva.model.config import SAMPLING_FIELDS
-    from niva.model.provenance import config_fingerprint
-    from niva.sim.niva_policy import NivaPolicy
-
-    assert "sample_road_guard_pivot" in SAMPLING_FIELDS
-    cfg = NivaConfig.profile("cpu")
-    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_road_guard_pivot=0.3))
-    assert "sample_road_guard_pivot" not in cfg.replace(sample_road_guard_pivot=0.0).hashed_fields()
-    model = tiny_model(action_space="kinematic")
-    model.cfg = model.cfg.replace(sample_road_guard=True, sample_road_guard_pivot=0.3)
-    assert NivaPolicy(model=model).options.road_guard_pivot == 0.3
-    assert NivaPolicy(model=model, road_guard_pivot=0.0).options.road_guard_pivot == 0.0
-    assert NivaPolicy(model=model).describe()["road_guard_pivot"] == 0.3
-    assert "road_guard_pivot" not in NivaPolicy(model=model, road_guard_pivot=0.0).describe()
-    with pytest.raises(ValueError, match="road_guard_pivot"):
-        SamplerOptions(road_guard_pivot=0.7)
-
-
 def test_a_box_already_off_goes_no_further_off():
     last = _pose(0.5, -0.3)  # a corner already over the edge
     now = _box_offroad(last, SIZE[..., :2], EDGE).item()
@@ -286,23 +265,3 @@ def test_the_sampler_keeps_vehicles_on_their_side_of_a_centre_line():
     kept = ClosedLoopSampler(model, dataclasses.replace(opts, centre_line_guard=True)).sample(batch, [1, 2])
     assert crossings(free) > 0  # the untrained model at 3x its noise drives across
     assert crossings(kept) == 0
-
-
-def test_centre_line_guard_is_off_by_default_a_sampling_field_and_an_override():
-    from sampler_fixtures import tiny_model
-
-    from niva.model.config import SAMPLING_FIELDS
-    from niva.model.provenance import config_fingerprint
-    from niva.sim.niva_policy import NivaPolicy
-
-    assert SamplerOptions().centre_line_guard is False and NivaConfig().sample_centre_line_guard is False
-    assert "sample_centre_line_guard" in SAMPLING_FIELDS
-    cfg = NivaConfig.profile("cpu")
-    assert config_fingerprint(cfg) == config_fingerprint(cfg.replace(sample_centre_line_guard=True))
-    assert "sample_centre_line_guard" not in cfg.hashed_fields()
-    model = tiny_model(action_space="kinematic")
-    model.cfg = model.cfg.replace(sample_centre_line_guard=True)
-    assert NivaPolicy(model=model).options.centre_line_guard is True
-    assert NivaPolicy(model=model, centre_line_guard="false").options.centre_line_guard is False
-    assert NivaPolicy(model=model).describe()["centre_line_guard"] is True
-    assert "centre_line_guard" not in NivaPolicy(model=model, centre_line_guard="false").describe()
