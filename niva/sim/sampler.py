@@ -439,10 +439,11 @@ class ClosedLoopSampler:
         if model.kinematic_space and opt.safety_gap > 0:
             action = self._keep_gap(state, action)
         if opt.road_guard or opt.centre_line_guard:
-            scenes = _rows(state.batch, slice(None, None, R))  # rows are scene-major: one per scene
             if opt.road_guard and state.road_edges is None:
+                scenes = _rows(state.batch, slice(None, None, R))  # rows are scene-major: one per scene
                 state = dataclasses.replace(state, road_edges=road_edge_segments(scenes).repeat_rows(R))
             if opt.centre_line_guard and state.centre_lines is None:
+                scenes = _rows(state.batch, slice(None, None, R))
                 lines = road_edge_segments(scenes, centre_line_token_mask).repeat_rows(R)
                 state = dataclasses.replace(state, centre_lines=lines)
             apply = is_kinematic(types) & state.simulated
