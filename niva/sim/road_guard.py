@@ -27,9 +27,9 @@ per step; here only the side rule at vertices is shared with it.
 Centre lines (``lines``, ``SamplerOptions.centre_line_guard``): the solid yellow lines between the two directions
 of a road are kept the same way, from whichever side the agent is on (the side of its centre before the step): no
 step takes its box further across one, and beyond a line's open end (inside a junction) it does not bind. Why: on
-the curves of a two-way road the learned model's lateral drift takes 3.5 % of the vehicle rollouts across a solid
-yellow line, which no logged vehicle crosses; the oncoming cars then stop face to face under the safety gap and
-hold everyone behind them (the stall diagnosis of README "Levers").
+the curves of a two-way road the learned model's lateral drift takes 2.7 % of the vehicle rollouts across a solid
+yellow line (``bench/centre_line_where.py``), which no logged vehicle crosses; the oncoming cars then stop face to
+face under the safety gap and hold everyone behind them (the stall diagnosis of README "Levers").
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def road_edge_segments(batch: NivaBatch, token_mask=road_edge_token_mask) -> Edg
     """Road-edge segments of each scene of ``batch`` in the model frame (from its road-edge map tokens; with
     ``token_mask`` = ``niva.data.features.centre_line_token_mask``, its centre-line tokens)."""
     B, M, _ = batch.map_pose.shape
-    P = (batch.map_feat.shape[-1] - 1) // 2
+    P = (batch.map_feat.shape[-1] - 1) // 2  # 2P + 1 columns, or 2P + 2 with the speed limits: P either way
     local = batch.map_feat[..., : 2 * P].reshape(B, M, P, 2) * MAP_COORD_SCALE
     c, s = torch.cos(batch.map_pose[..., 2])[..., None], torch.sin(batch.map_pose[..., 2])[..., None]
     px = batch.map_pose[..., 0, None] + c * local[..., 0] - s * local[..., 1]
