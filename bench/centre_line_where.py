@@ -5,7 +5,7 @@ centre-line guard (``SamplerOptions.centre_line_guard``) is for.
 
 Every simulated vehicle (evaluated or not), its path from "now" (the log's valid steps; each rollout's 80 steps)
 tested segment by segment against the map's SOLID_SINGLE / SOLID_DOUBLE_YELLOW road lines: a proper crossing of
-the centre's path, not a box touching the line. What found the 3.5 % of the shipped model's vehicle rollouts that
+the centre's path, not a box touching the line. What found the 2.7 % of the shipped model's vehicle rollouts that
 cross into the oncoming lanes on curves, which no logged vehicle does (README "Levers").
 """
 
@@ -35,17 +35,14 @@ def crosses(path: np.ndarray, lines: np.ndarray) -> np.ndarray:
 
 
 def centre_lines(scenario_map) -> np.ndarray:
-    """Segments [S, 2, 2] (world x, y) of a ``MapPolylines``' solid yellow road lines."""
-    from niva.data.features import SOLID_YELLOW_LINE_TYPES
-    from niva.data.scenario import MapType
+    """Segments [S, 2, 2] (world x, y) of a ``MapPolylines``' solid yellow road lines (the centre-line guard's)."""
+    from niva.sim.road_guard import guarded_features
 
     segs = []
-    for f in range(scenario_map.num_features):
-        if (scenario_map.feature_type[f] == MapType.ROAD_LINE
-                and int(scenario_map.feature_subtype[f]) in SOLID_YELLOW_LINE_TYPES):
-            p = scenario_map.polyline(f)[:, :2].astype(np.float64)
-            if len(p) > 1:
-                segs.append(np.stack([p[:-1], p[1:]], axis=1))
+    for f in np.flatnonzero(guarded_features(scenario_map, centre_lines=True)):
+        p = scenario_map.polyline(f)[:, :2].astype(np.float64)
+        if len(p) > 1:
+            segs.append(np.stack([p[:-1], p[1:]], axis=1))
     return np.concatenate(segs) if segs else np.zeros((0, 2, 2))
 
 

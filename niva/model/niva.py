@@ -673,9 +673,12 @@ class Niva(nn.Module):
             map_emb=map_emb, map_pose=batch.map_pose, map_mask=batch.map_mask,
             sig_emb=sig_emb, sig_pose=batch.sig_pose, sig_valid=batch.sig_valid,
             size=batch.size, agent_type=batch.agent_type, agent_mask=batch.agent_mask, sig_state=batch.sig_state,
-            lanes=lane_mask(batch.map_type, batch.map_mask),
-            lane_speed=batch.map_feat[..., -1] if self.cfg.speed_limit_features else None,
+            lanes=lane_mask(batch.map_type, batch.map_mask), lane_speed=self._lane_speed(batch),
         )
+
+    def _lane_speed(self, batch: NivaBatch) -> torch.Tensor | None:
+        """The map tokens' speed-limit column [B,M] the lane features read (``cfg.speed_limit_features``), or None."""
+        return batch.map_feat[..., -1] if self.cfg.speed_limit_features else None
 
     def _agent_tokens(self, pose, valid, ctx_size, agent_type, signals=None, t0: int = 0, lanes=None):
         """Tokens [B,N,T,D] of a pose sequence [B,N,T,4] (actions derived here, as in ``step``). ``signals``:
@@ -697,7 +700,7 @@ class Niva(nn.Module):
         return self._agent_tokens(batch.pose, batch.valid, batch.size, batch.agent_type,
                                   (batch.sig_pose, batch.sig_state),
                                   lanes=(batch.map_pose, lane_mask(batch.map_type, batch.map_mask),
-                                         batch.map_feat[..., -1] if self.cfg.speed_limit_features else None))
+                                         self._lane_speed(batch)))
 
     # ------------------------------------------------------------------------------------------ neighbours
     def _map_neighbours(self, ctx: SceneContext, q_xy, q_step, k, candidates: MapCandidates | None = None):

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from niva.data.features import MAP_COORD_SCALE, SOLID_YELLOW_LINE_TYPES, NivaBatch, road_edge_token_mask
@@ -121,23 +122,27 @@ def segments_from_polylines(polylines: list[torch.Tensor]) -> EdgeSegments:
                         end[:, nxt.clamp(max=S - 1)], ~first[None], ~last[None])
 
 
+def guarded_features(m, centre_lines: bool = False) -> np.ndarray:
+    """bool [F]: the features of a ``MapPolylines`` the guard keeps boxes from crossing - its road edges, or with
+    ``centre_lines`` its solid yellow road lines (``niva.data.features.SOLID_YELLOW_LINE_TYPES``)."""
+    from niva.data.scenario import MapType
+
+    if centre_lines:
+        return (m.feature_type == MapType.ROAD_LINE) & np.isin(m.feature_subtype, SOLID_YELLOW_LINE_TYPES)
+    return m.feature_type == MapType.ROAD_EDGE
+
+
 def scene_edge_segments(maps, origins: torch.Tensor, centre_lines: bool = False) -> EdgeSegments:
     """The FULL road-edge polylines of each scene's map (``MapPolylines``, world frame) in the model frame (minus
     ``origins`` [B, >=2]), rows padded to the longest; ``centre_lines``: its solid yellow lines instead. Why: the
     model's map tokens are only the nearest ``max_map_tokens`` of a scene (256 in the CPU profile), which can leave
     half of a large scene's road edges out; the policy, which has the whole scenario, hands the sampler these."""
-    from niva.data.scenario import MapType
-
-    def wanted(f: int) -> bool:
-        if centre_lines:
-            return m.feature_type[f] == MapType.ROAD_LINE and int(m.feature_subtype[f]) in SOLID_YELLOW_LINE_TYPES
-        return m.feature_type[f] == MapType.ROAD_EDGE
-
     rows = []
     for m, origin in zip(maps, origins):
         polys = []
+        wanted = guarded_features(m, centre_lines)
         for f in range(m.num_features):
-            if wanted(f) and m.start[f + 1] - m.start[f] >= 2:
+            if wanted[f] and m.start[f + 1] - m.start[f] >= 2:
                 pts = torch.as_tensor(m.points[m.start[f]: m.start[f + 1], :2], dtype=torch.float64)
                 polys.append((pts - origin[:2].double().cpu()).float())
         rows.append(segments_from_polylines(polys) if polys else None)
