@@ -33,7 +33,7 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
                                   "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
-                                  "sample_centre_line_guard", "speed_limit_features"})
+                                  "sample_centre_line_guard", "speed_limit_features", "finetune_style"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -147,6 +147,10 @@ class NivaConfig:
     # fine-tuning pays the full KL(q(b) || N(0, I)) (with free bits there the style KL grew without bound over 900
     # fine-tuning steps: README, "Both minADE levers at once diverge"); True keeps them in both stages.
     style_free_bits_in_finetune: bool = True
+    # [choice beyond the paper] the style the fine-tuning's guided rollouts drive with: "inferred", each agent's
+    # E q(b) of its log (as first built); "prior", a draw from N(0, I), as sampling does - so the decoder is not
+    # trained on states only styles far from the prior produce (README, "Fine-tuning with the style of the prior").
+    finetune_style: str = "inferred"
     # [choice beyond the paper] against dead intentions (a hard E-step can give every agent to one code): every this
     # many steps, a code the E-step gave fewer than 1/(4K) of the agents since the last check restarts as a perturbed
     # copy of the most used one (k-means style splitting, Niva.reset_dead_intentions); 0 = off (the paper).
@@ -193,6 +197,8 @@ class NivaConfig:
             raise ConfigError(f"action_space must be 'displacement' (paper) or 'kinematic', got {self.action_space!r}")
         if self.finetune_target not in ("best", "recovery"):
             raise ConfigError(f"finetune_target must be 'best' or 'recovery', got {self.finetune_target!r}")
+        if self.finetune_style not in ("inferred", "prior"):
+            raise ConfigError(f"finetune_style must be 'inferred' or 'prior', got {self.finetune_style!r}")
         if self.sample_noise not in ("fixed", "fresh"):
             raise ConfigError(f"sample_noise must be 'fixed' (paper) or 'fresh', got {self.sample_noise!r}")
         if not 0.0 <= self.sample_road_guard_pivot <= 0.5:

@@ -5,7 +5,7 @@ compound (the heading drift that bends straight roads into arcs). The fix of the
 rollout fine-tuning, Zhang et al. 2024), in NIVA's continuous action space:
 
 1. *Guided rollout* (no gradient): from the logged history, the model runs closed loop with the E-step's
-   intention and the mean style of the log; at every step it draws ``K`` candidate actions from its own
+   intention and the mean style of the log (``finetune_style`` "prior": a style drawn from N(0, I)); at every step it draws ``K`` candidate actions from its own
    predictive distribution and executes the one whose pose is closest to the logged pose of that step. The
    rollout stays near the log but visits the states the model itself produces.
 2. *Targets* (``finetune_target``): "best" (default) - the executed closest-of-K action itself, so the model
@@ -44,6 +44,8 @@ def guided_rollout(model, batch: NivaBatch, candidates: int, generator: torch.Ge
     try:
         z = model.infer_intention(batch).argmax(-1)
         b, _ = model.infer_style(batch)
+        if cfg.finetune_style == "prior":  # drive with a style drawn as sampling draws it
+            b = torch.randn(b.shape, generator=generator, device=b.device, dtype=b.dtype)
         ctx = model.encode_context(batch)
         pred, cache = model.init_cache(ctx, batch.pose[:, :, :Th], batch.valid[:, :, :Th], z, b)
         sim = batch.agent_mask & batch.valid[:, :, Th - 1]

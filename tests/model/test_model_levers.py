@@ -526,6 +526,40 @@ def test_fine_tuning_pays_the_plain_style_kl_where_the_free_bits_stop_at_it():
     assert torch.equal(tf_b, tf_p)
 
 
+def test_guided_rollouts_drive_with_the_inferred_style_or_one_drawn_from_the_prior():
+    from model_fixtures import batch_of, scenes, tiny_config
+
+    from niva.model.finetune import guided_rollout
+    from niva.model.niva import Niva
+
+    assert NivaConfig().finetune_style == "inferred"  # default: the log's mean style, as first built
+    with pytest.raises(ValueError, match="finetune_style"):
+        tiny_config(finetune_style="log")
+    torch.manual_seed(0)
+    inferred = Niva(tiny_config()).eval()
+    prior = Niva(tiny_config(finetune_style="prior")).eval()
+    prior.load_state_dict(inferred.state_dict())
+    batch = batch_of(scenes(), inferred.cfg)
+    styles = {}
+    for name, model in (("inferred", inferred), ("prior", prior)):
+        real = model.init_cache
+
+        def spy(ctx, pose, valid, z, b, _real=real, _name=name, **kw):
+            styles[_name] = b.clone()
+            return _real(ctx, pose, valid, z, b, **kw)
+
+        model.init_cache = spy
+        guided_rollout(model, batch, candidates=4, generator=torch.Generator().manual_seed(0))
+    mean, _ = inferred.infer_style(batch)
+    assert torch.equal(styles["inferred"], mean)
+    drawn = styles["prior"]
+    assert drawn.shape == mean.shape and not torch.allclose(drawn, mean)
+    assert abs(float(drawn.std()) - 1.0) < 0.3 and abs(float(drawn.mean())) < 0.3  # a standard-normal draw
+    # the draw is the generator's: the same seed draws the same styles
+    guided_rollout(prior, batch, candidates=4, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(styles["prior"], drawn)
+
+
 def test_dead_intentions_restart_as_copies_of_the_busiest_one():
     from model_fixtures import batch_of, scenes, tiny_config
 
