@@ -10,7 +10,9 @@ A variant is ``NAME=CHECKPOINT[:key=value,...]`` with ``NivaPolicy`` keyword arg
 takes every agent's latents from its logged future. Constant velocity and log replay are scored in the same run
 (``--no-baselines`` leaves them out). Every row: the WOSAC 2024 buckets from the fast engine (held to the official
 one), the rates, and from ``niva.wosac.diagnose`` the stationary-agent drift and the share of looping rollouts.
-Resumable: rollouts and scores already in OUT are reused. Writes ``OUT/levers.json`` and ``OUT/levers.md``.
+Resumable: rollouts and scores already in OUT are reused. Writes ``OUT/levers.json`` and ``OUT/levers.md``; rows
+an earlier invocation wrote there for variants this one does not run are kept, after this run's rows and marked
+``earlier_run`` (their paired differences, if any, are to that run's reference).
 ``--reference NAME``: every other row also gets its paired difference to that row in realism and minADE (the mean
 over the scenarios both scored, with a 95 % scenario-bootstrap interval, ``niva.wosac.control_metrics``), and
 the share of scenarios where it scores the higher realism.
@@ -107,6 +109,23 @@ def add_paired(rows: list[dict], records: dict[str, list[dict]], reference: str)
         r["paired_vs_reference"] = {"reference": reference, **paired}
 
 
+def merge_rows(rows: list[dict], previous: list[dict]) -> list[dict]:
+    """This run's ``rows``, then the ``previous`` rows (an earlier ``levers.json`` in the same folder) of variants
+    this run did not score, marked ``earlier_run``: a second invocation adds to a study instead of erasing it."""
+    names = {r["variant"] for r in rows}
+    return rows + [{**r, "earlier_run": True} for r in previous if r["variant"] not in names]
+
+
+def _read_rows(path: Path) -> list[dict]:
+    """The rows of an earlier ``levers.json`` (none if there is no such file)."""
+    if not path.exists():
+        return []
+    try:
+        return json.loads(path.read_text())["rows"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise SystemExit(f"{path}: not a levers.json this script wrote ({e}); move it away or pick another --out") from None
+
+
 def _signed(e: dict | None, digits: int) -> str:
     if not e or e.get("value") is None:
         return "-"
@@ -120,7 +139,8 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         drift = r["stationary_drift_m"].get("all")
         cells = [f"{r[k]:.4f}" if k != "min_ade" else f"{r[k]:.2f}" for k in KEYS]
-        lines.append(f"| {r['variant']} | " + " | ".join(cells) +
+        name = r["variant"] + (" (earlier run)" if r.get("earlier_run") else "")
+        lines.append(f"| {name} | " + " | ".join(cells) +
                      f" | {'-' if drift is None else f'{drift:.2f}'} | {r['loop_fraction']:.3f} |")
     paired = [r for r in rows if "paired_vs_reference" in r]
     if paired:
@@ -129,7 +149,8 @@ def markdown(rows: list[dict]) -> str:
         for r in paired:
             p = r["paired_vs_reference"]
             share = p["realism_better_share"]
-            lines.append(f"| {r['variant']} | {_signed(p['realism_meta_metric'], 4)} | {_signed(p['min_ade'], 2)} | "
+            name = r["variant"] + (" (earlier run)" if r.get("earlier_run") else "")
+            lines.append(f"| {name} | {_signed(p['realism_meta_metric'], 4)} | {_signed(p['min_ade'], 2)} | "
                          f"{'-' if share is None else f'{share:.0%}'} |")
     return "\n".join(lines) + "\n"
 
@@ -166,6 +187,7 @@ def main() -> int:
     if args.reference:
         add_paired(rows, records, args.reference)
     args.out.mkdir(parents=True, exist_ok=True)
+    rows = merge_rows(rows, _read_rows(args.out / "levers.json"))
     atomic_write_text(args.out / "levers.json", json.dumps({"rows": rows, "data": args.data,
                                                             "rollouts": args.rollouts,
                                                             "max_scenarios": args.max_scenarios}, indent=1))

@@ -45,3 +45,17 @@ def test_paired_differences_find_a_known_effect_and_a_known_null():
     assert lo < 0 < hi and same["realism_better_share"] == 0.5
     with pytest.raises(SystemExit, match="no such variant"):
         levers.add_paired(rows, records, "missing")
+
+
+def test_a_second_invocation_keeps_the_earlier_rows_of_variants_it_did_not_run(tmp_path):
+    levers = _levers()
+    earlier = [{"variant": "shipped", "realism_meta_metric": 0.80}, {"variant": "lever", "realism_meta_metric": 0.79}]
+    now = [{"variant": "lever", "realism_meta_metric": 0.81}, {"variant": "new", "realism_meta_metric": 0.78}]
+    merged = levers.merge_rows(now, earlier)
+    assert [r["variant"] for r in merged] == ["lever", "new", "shipped"]
+    assert merged[0]["realism_meta_metric"] == 0.81 and "earlier_run" not in merged[0]  # re-run: this run's row
+    assert merged[2]["earlier_run"] and merged[2]["realism_meta_metric"] == 0.80
+    assert levers._read_rows(tmp_path / "levers.json") == []
+    (tmp_path / "levers.json").write_text("not json")
+    with pytest.raises(SystemExit, match="levers.json"):
+        levers._read_rows(tmp_path / "levers.json")
