@@ -123,7 +123,8 @@ def _read_rows(path: Path) -> list[dict]:
     try:
         return json.loads(path.read_text())["rows"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise SystemExit(f"{path}: not a levers.json this script wrote ({e}); move it away or pick another --out") from None
+        raise SystemExit(f"{path}: not a levers.json this script wrote ({e}); "
+                         "move it away or pick another --out") from None
 
 
 def _signed(e: dict | None, digits: int) -> str:
