@@ -125,14 +125,11 @@ def _load(args) -> tuple[list[bytes], list[dict]]:
     return blobs, rows
 
 
-def _spearman(a, b) -> float:
-    from scipy.stats import spearmanr
-    return float(spearmanr(a, b).statistic) if len(a) > 2 else float("nan")
-
-
 def latent_checks(blobs: list[bytes], rows: list[dict]) -> dict:
     """Style -> free-flow speed correlation, and intention -> end-point separation (from the protos + latents)."""
     from waymo_open_dataset.protos import scenario_pb2
+
+    from niva.sim.control_stats import spearman
     lat = {(r["scenario_id"], r["object_id"]): r for r in rows}
     styles, speeds, ratios = [], [], []
     ends: dict[tuple, list] = {}
@@ -206,8 +203,8 @@ def latent_checks(blobs: list[bytes], rows: list[dict]) -> dict:
                 (ia, la), (ib, lb) = items[i], items[j]
                 (same_int if ia == ib else diff_int).append(la != lb)
     return {
-        "style_speed_spearman": _spearman(styles, speeds),
-        "style_speed_ratio_spearman": _spearman(styles, ratios),
+        "style_speed_spearman": spearman(styles, speeds),
+        "style_speed_ratio_spearman": spearman(styles, ratios),
         "free_flow_vehicles": len(styles),
         "end_lane_differs_given_different_intention": float(np.mean(diff_int)) if diff_int else float("nan"),
         "end_lane_differs_given_same_intention": float(np.mean(same_int)) if same_int else float("nan"),
