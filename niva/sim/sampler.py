@@ -260,7 +260,6 @@ class SamplerState:
     conditioning: Conditioning | None
     history_len: int
     last_dx: torch.Tensor | None = None  # [B*R, N] the last longitudinal step (kinematic action space)
-    start_dx: torch.Tensor | None = None  # PATCH: the step at "now"
     agent_order: torch.Tensor | None = None  # [B*R, N'] the batch's agents in the network rows (None: all N)
     full_pose: torch.Tensor | None = None  # [B*R, N, 4] every agent's pose at the current step (non-simulated stay)
     full_draws: Draws | None = None  # the draws for all N agents (what a SampleResult reports)
@@ -404,7 +403,7 @@ class ClosedLoopSampler:
         return SamplerState(
             batch=rep, ctx=ctx, sig_state=_repeat_rows(sig_state, R), sig_ok=_repeat_rows(sig_ok, R), draws=draws,
             pred=pred, caches=caches, chunks=chunks, last_pose=rep.pose[:, :, Th - 1], simulated=simulated, k=0,
-            B=B, R=R, conditioning=conditioning, history_len=Th, last_dx=last_dx, start_dx=last_dx,
+            B=B, R=R, conditioning=conditioning, history_len=Th, last_dx=last_dx,
             agent_order=None if order is None else _repeat_rows(order, R), full_pose=full_pose, full_draws=full_draws,
             full_simulated=_repeat_rows(full_sim, R),
         )
@@ -520,32 +519,6 @@ class ClosedLoopSampler:
                                      max_heading=max_heading)
         has, gap, j = has[:, 0], gap[:, 0], j[:, 0]  # [BR, N]
         apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
-        import os
-        acc = float(os.environ.get("NIVA_RESTART_ACC", "0"))
-        if acc > 0:  # PATCH: a vehicle that drove at "now", stands now with the way ahead free, starts again
-            dt = self.model.cfg.dt
-            free = ~has | (gap > float(os.environ.get("NIVA_RESTART_FREE", "10")))
-            stuck = (self.model.kinematic_mask(state.batch.agent_type) & state.simulated & free
-                     & (state.last_dx < float(os.environ.get("NIVA_RESTART_UNTIL", "0.05"))) & (state.start_dx > 0.2))
-            from niva.data.features import RED_STATES
-            sp = state.batch.sig_pose  # [BR, L, 3]
-            if sp is not None and sp.shape[1] > 0:
-                row = min(state.history_len + state.k - 1, state.sig_state.shape[1] - 1)
-                st = state.sig_state[:, row]  # [BR, L]
-                red = torch.zeros_like(st, dtype=torch.bool)
-                for r in RED_STATES:
-                    red |= st == r
-                x, y, h = state.last_pose[..., 0], state.last_pose[..., 1], state.last_pose[..., 3]  # [BR, N]
-                dxs = sp[:, None, :, 0] - x[..., None]
-                dys = sp[:, None, :, 1] - y[..., None]
-                c, s_ = torch.cos(h)[..., None], torch.sin(h)[..., None]
-                lx, ly = c * dxs + s_ * dys, -s_ * dxs + c * dys
-                facing = torch.cos(sp[:, None, :, 2] - h[..., None]) > 0.7
-                before_red = ((lx > 0) & (lx < 25) & (ly.abs() < 2.5) & facing & red[:, None, :]).any(-1)
-                stuck = stuck & ~before_red
-            dx = torch.where(stuck, torch.maximum(action[..., 0], state.last_dx + acc * dt * dt), action[..., 0])
-            dy = torch.where(stuck, dx * torch.tan(0.5 * action[..., 3]), action[..., 1])
-            action = torch.stack([dx, dy, action[..., 2], action[..., 3]], dim=-1)
         return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, opt.safety_gap,
                           brake=opt.gap_brake, dt=self.model.cfg.dt)
 
