@@ -13,7 +13,9 @@ the end where the log still drives is put down to a leader at the gap, a road ed
 in the log at that step), or none of these (the model stops by itself); so is the first step at which it fell below
 that speed (if it moved at the start), where the leader is also split by its relative heading and whether it drives
 in the log then (a queue behind a stop that only the rollout has): the end says where vehicles stand, the first stop
-why they began to.
+why they began to. After that first stop: whether the rollout ever drives again (faster than 2 m/s), and for those that
+never do, whether the way ahead was free (no agent within 10 m in the corridor) on most of the remaining steps - a
+car that stands for good on a free road is the model's own standstill, not a rule's.
 """
 
 from __future__ import annotations
@@ -101,6 +103,25 @@ def _stop_cause(s: _Scene, a: int, n: int, t: int, split_leader: bool) -> str:
     return _at_stop_line(s.pose[a, n, t], s.signals, t) or "neither"
 
 
+RESTART_SPEED = 2.0  # m/s: a stopped vehicle "drives again" above this
+FREE_AHEAD = 10.0  # m: no agent this close ahead in the corridor = the way ahead is free
+
+
+def after_first_stop(speed: torch.Tensor, ok: torch.Tensor, has: torch.Tensor, gap: torch.Tensor, t: int
+                     ) -> tuple[bool, float | None]:
+    """A rollout's fate after its first stop at step ``t`` (``speed`` [91] m/s, ``ok`` [91] valid, ``has`` / ``gap``
+    [91] its leader): ``(restarted, free_share)`` - whether it drives faster than :data:`RESTART_SPEED` at a later
+    valid step, and if it never does the share of its later valid steps with no leader within :data:`FREE_AHEAD`
+    (None when no valid step follows)."""
+    later = [u for u in range(t + 1, speed.shape[-1]) if bool(ok[u])]
+    if any(float(speed[u]) > RESTART_SPEED for u in later):
+        return True, None
+    if not later:
+        return False, None
+    free = [not (bool(has[u]) and float(gap[u]) < FREE_AHEAD) for u in later]
+    return False, sum(free) / len(free)
+
+
 def main() -> int:
     from bench.where_common import parse_where_args, scenario_batches
     from niva.data.features import nearest_leader
@@ -114,6 +135,7 @@ def main() -> int:
     stuck_why = collections.Counter()
     first_why = collections.Counter()  # the same at the first step below STALLED, for the rollouts that moved then
     rollouts: dict[str, list] = collections.defaultdict(list)  # (log speed, sim speed, ever held, stuck at end)
+    fates: list[tuple[bool, float | None]] = []  # after_first_stop of each first stop where the log drives
     for scenario, prepared, b in scenario_batches(args):
         type_of = {t.id: t.object_type for t in scenario.tracks}
         kinds = torch.tensor([type_of[int(i)] for i in prepared.object_id])  # evaluated objects first
@@ -157,6 +179,11 @@ def main() -> int:
                 sv = lv & sok[a, n, T0:]
                 if int(sv.sum()) < 5:
                     continue
+                both = torch.cat([torch.zeros(T0, dtype=torch.bool), sv])  # [91]
+                stops = [t for t in range(T0, 91) if bool(both[t]) and float(speed[a, n, t]) < STALLED
+                         and float(speed[0, n, t]) > STILL_MOVING and float(speed[a, n, t - 1]) >= STALLED]
+                if stops:
+                    fates.append(after_first_stop(speed[a, n], both, has[a, :, n], gap[a, :, n], stops[0]))
                 log_v = float(speed[0, n, T0:][sv].mean())
                 sim_v = float(speed[a, n, T0:][sv].mean())
                 last = int(torch.nonzero(sv)[-1]) + T0
@@ -189,6 +216,13 @@ def main() -> int:
               + ", ".join(f"{w} {c / max(sum(stuck_why.values()), 1):.2f}" for w, c in stuck_why.most_common()))
         print(f"  where the {sum(first_why.values())} of them that moved at the start first fell below {STALLED} m/s: "
               + ", ".join(f"{w} {c / max(sum(first_why.values()), 1):.2f}" for w, c in first_why.most_common()))
+    if fates:
+        never = [f for r, f in fates if not r and f is not None]
+        print(f"vehicle rollouts that fall below {STALLED} m/s where the log drives faster than {STILL_MOVING}: "
+              f"{len(fates)}; drive again (> {RESTART_SPEED} m/s): {np.mean([r for r, _ in fates]):.3f}; of the "
+              f"{len(never)} that never do, the way ahead free (no agent within {FREE_AHEAD:.0f} m) on >= 90 % of "
+              f"the remaining steps: {np.mean([f >= 0.9 for f in never]) if never else 0:.3f}, on none: "
+              f"{np.mean([f == 0 for f in never]) if never else 0:.3f}")
     return 0
 
 
