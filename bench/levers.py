@@ -36,7 +36,8 @@ KEYS = ("realism_meta_metric", "kinematic_metrics", "interactive_metrics", "map_
 SHORT = ("realism", "kinematic", "interactive", "map", "minADE", "collision", "offroad", "red light")
 
 
-FLOAT_OPTIONS = ("noise_scale", "safety_gap", "rest_speed", "gap_brake", "noise_rho", "road_guard_pivot", "gap_heading")
+FLOAT_OPTIONS = ("noise_scale", "safety_gap", "rest_speed", "gap_brake", "noise_rho", "road_guard_pivot", "gap_heading",
+                 "lane_keep", "lane_keep_dead_zone")
 
 
 def parse_variant(text: str) -> tuple[str, dict]:

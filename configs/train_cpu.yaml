@@ -10,6 +10,8 @@ sample_safety_gap: 2.0
 sample_gap_brake: 3.0
 sample_road_guard: true
 sample_rest_speed: 0.3
+sample_lane_keep: 0.5
+sample_gap_heading: 90.0
 finetune_steps: 900
 finetune_candidates: 8
 finetune_lr: 0.0002

@@ -25,7 +25,8 @@ report:
 profiles:
   quick:
     data: {max_val_scenarios: 4}
-    train: {profile: cpu, config: {sample_gap_brake: 0.0, finetune_steps: 300},
+    train: {profile: cpu, config: {sample_gap_brake: 0.0, sample_lane_keep: 0.0, sample_gap_heading: 180.0,
+                                   finetune_steps: 300},
             max_steps: 150, device: cpu, torch_threads: 1, tensorboard: false}
     eval: {engine: auto, device: cpu, torch_threads: 1, warmup_scenarios: 0}  # no ms/scenario in this table
   # standard: converged CPU models on this 2-core box, all three jobs in about 2.5 h (README "Ablations").
@@ -45,7 +46,8 @@ profiles:
     # memory_probe_steps: the memory curve, each model's training memory on the same batches (4 teacher-forced
     # + 4 fine-tuning steps, fresh processes): CPU peak-RSS rise, and GPU memory where a GPU is present. It is
     # not part of a model's fingerprint, so the models stay shared with the other two jobs.
-    train: {profile: cpu, config: {sample_gap_brake: 0.0, finetune_steps: 300},
+    train: {profile: cpu, config: {sample_gap_brake: 0.0, sample_lane_keep: 0.0, sample_gap_heading: 180.0,
+                                   finetune_steps: 300},
             device: cpu, torch_threads: 1, tensorboard: false, validate: true,
             plateau_min_delta: 0.2, plateau_evals: 3, reuse_checkpoint: models/niva_cpu_ablation.pt,
             memory_probe_steps: 4}

@@ -57,7 +57,8 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
 _NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
-                 "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard",
+                 "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard", "lane_keep",
+                 "lane_keep_dead_zone",
                  "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
@@ -100,6 +101,13 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--centre-line-guard", choices=("true", "false"), default=None,
                    help="vehicle/cyclist steps never take the box further across a solid yellow centre line "
                         "(niva.sim.road_guard; default: the checkpoint's sample_centre_line_guard)")
+    g.add_argument("--lane-keep", type=float_between(0.0, 1.0, "per step"), default=None, metavar="W",
+                   help="vehicles off their lane's centre are steered back, the sampled heading change blended "
+                        "towards a pure-pursuit one with weight up to W per step (niva.sim.lane_keep; 0 = off; "
+                        "default: the checkpoint's sample_lane_keep)")
+    g.add_argument("--lane-keep-dead-zone", type=non_negative_float, default=None, metavar="M",
+                   help="with --lane-keep: the rule starts M metres off the lane centre, full at 2M (default: the "
+                        "checkpoint's sample_lane_keep_dead_zone)")
     g.add_argument("--rest-speed", type=non_negative_float, default=None, metavar="V",
                    help="a pedestrian whose expected step is slower than V m/s stands still (0 = off; default: the "
                         "checkpoint's sample_rest_speed)")

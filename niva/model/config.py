@@ -24,7 +24,7 @@ from niva.errors import NivaError
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
                              "sample_road_guard", "sample_rest_speed", "sample_gap_brake",
                              "sample_noise_rho", "sample_road_guard_pivot", "sample_gap_heading",
-                             "sample_centre_line_guard"})
+                             "sample_centre_line_guard", "sample_lane_keep", "sample_lane_keep_dead_zone"})
 
 
 
@@ -33,7 +33,8 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 # default, so those models keep their fingerprints. A new field with a default that changes nothing goes here.
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
                                   "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
-                                  "sample_centre_line_guard", "speed_limit_features", "finetune_style"})
+                                  "sample_centre_line_guard", "speed_limit_features", "finetune_style",
+                                  "sample_lane_keep", "sample_lane_keep_dead_zone"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 
 
@@ -135,6 +136,11 @@ class NivaConfig:
     # [choice beyond the paper] a vehicle's / cyclist's step never takes its box further across a solid yellow centre
     # line (niva.sim.road_guard). A rule like the road guard; False = not checked.
     sample_centre_line_guard: bool = False
+    # [choice beyond the paper] a vehicle more than ``sample_lane_keep_dead_zone`` m off the centre of the lane
+    # running its way is steered back, its sampled heading change blended towards a pure-pursuit one with up to this
+    # weight per step (niva.sim.lane_keep). A rule like the road guard; 0 = off (the learned model alone).
+    sample_lane_keep: float = 0.0
+    sample_lane_keep_dead_zone: float = 0.15
     # [choice beyond the paper] a pedestrian whose expected step is slower than this (m/s) stands still instead of
     # taking the noisy sample (niva.sim.sampler.Sampler._hold_at_rest). A rule: measured as a lever; 0 = off.
     sample_rest_speed: float = 0.0
@@ -206,6 +212,9 @@ class NivaConfig:
                               f"{self.sample_road_guard_pivot}")
         if not 0.0 <= self.sample_noise_rho < 1.0:
             raise ConfigError(f"sample_noise_rho must be in [0, 1), got {self.sample_noise_rho}")
+        if not 0.0 <= self.sample_lane_keep <= 1.0 or self.sample_lane_keep_dead_zone <= 0:
+            raise ConfigError(f"sample_lane_keep must be in [0, 1] and sample_lane_keep_dead_zone > 0 (m), got "
+                              f"{self.sample_lane_keep}, {self.sample_lane_keep_dead_zone}")
         if not 0.0 <= self.sample_gap_heading <= 180.0:
             raise ConfigError(f"sample_gap_heading must be in [0, 180] degrees, got {self.sample_gap_heading}")
         if self.estep_goal_weight < 0:
@@ -326,6 +335,8 @@ CPU_PROFILE: dict[str, Any] = dict(
     sample_gap_brake=3.0,
     sample_road_guard=True,
     sample_rest_speed=0.3,
+    sample_lane_keep=0.5,
+    sample_gap_heading=90.0,
     finetune_steps=900,
     finetune_candidates=8,
     finetune_lr=2e-4,

@@ -59,7 +59,8 @@ class NivaPolicy(Policy):
                  safety_gap: float | None = None, road_guard: bool | str | None = None, rest_speed: float | None = None,
                  gap_brake: float | None = None, noise_rho: float | None = None,
                  road_guard_pivot: float | None = None, gap_heading: float | None = None,
-                 centre_line_guard: bool | str | None = None,
+                 centre_line_guard: bool | str | None = None, lane_keep: float | None = None,
+                 lane_keep_dead_zone: float | None = None,
                  intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
@@ -83,7 +84,10 @@ class NivaPolicy(Policy):
                                                              else road_guard_pivot),
                                       gap_heading=float(cfg.sample_gap_heading if gap_heading is None else gap_heading),
                                       centre_line_guard=(cfg.sample_centre_line_guard if centre_line_guard is None
-                                                         else _flag(centre_line_guard)))
+                                                         else _flag(centre_line_guard)),
+                                      lane_keep=float(cfg.sample_lane_keep if lane_keep is None else lane_keep),
+                                      lane_keep_dead_zone=float(cfg.sample_lane_keep_dead_zone if lane_keep_dead_zone
+                                                                is None else lane_keep_dead_zone))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -137,6 +141,11 @@ class NivaPolicy(Policy):
         if sampler.options.centre_line_guard:  # the same for the centre lines
             lines = scene_edge_segments(maps, nb.origin, centre_lines=True)
             state = dataclasses.replace(state, centre_lines=lines.repeat_rows(num_rollouts))
+        if sampler.options.lane_keep > 0:  # the whole map's vehicle lanes, at full resolution
+            from niva.sim.lane_keep import scene_lane_segments
+
+            lanes = scene_lane_segments(maps, nb.origin)
+            state = dataclasses.replace(state, lane_centres=lanes.repeat_rows(num_rollouts))
         return {"sampler": sampler, "state": state, "rows": torch.from_numpy(index).to(self.device),
                 "origin": nb.origin.double(), "num_lanes": [s.sig_pose.shape[0] for s in scenes]}
 
@@ -185,6 +194,9 @@ class NivaPolicy(Policy):
             out["gap_heading"] = opt.gap_heading
         if opt.centre_line_guard:  # the same
             out["centre_line_guard"] = True
+        if opt.lane_keep > 0:  # the same
+            out["lane_keep"] = opt.lane_keep
+            out["lane_keep_dead_zone"] = opt.lane_keep_dead_zone
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}
         if self.aggressiveness:

@@ -39,7 +39,9 @@ import torch
 
 from niva.data.features import NivaBatch, centre_line_token_mask, nearest_leader, take_agents
 from niva.data.scenario import AgentType
-from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, world_to_actions
+from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, max_curvature, world_to_actions
+from niva.sim.lane_keep import REFRESH_STEPS as LANE_REFRESH_STEPS
+from niva.sim.lane_keep import lane_candidates, steer_to_lane, token_lane_segments
 from niva.sim.road_guard import EdgeSegments, keep_on_road, road_edge_segments
 
 NoiseMode = Literal["fixed", "fresh"]
@@ -89,6 +91,12 @@ class SamplerOptions:
     # the side it is on (niva.sim.road_guard; the map's lines in the policy, else the scene's line tokens). Why: the
     # model's lateral drift on curves crosses into the oncoming lanes, where it meets oncoming cars face to face.
     centre_line_guard: bool = False
+    # vehicles more than ``lane_keep_dead_zone`` m off the centre of the lane running their way are steered back
+    # towards it, the sampled heading change blended towards a pure-pursuit one with up to this weight per step
+    # (niva.sim.lane_keep); 0 = off (the model alone). Why: the model's lateral drift puts cars into the next lane's
+    # or the oncoming corridor, where the safety gap stops them and the traffic behind them (README "Levers").
+    lane_keep: float = 0.0
+    lane_keep_dead_zone: float = 0.15
     # a pedestrian whose expected step (the model's mean, before noise) is slower than this many m/s stands still
     # instead of taking the noisy sample; 0 = off (the model alone). A rule like the two above: see `_hold_at_rest`.
     rest_speed: float = 0.0
@@ -106,6 +114,9 @@ class SamplerOptions:
             raise ValueError(f"road_guard_pivot must be in [0, 0.5] (of the box length), got {self.road_guard_pivot}")
         if not 0.0 <= self.noise_rho < 1.0:
             raise ValueError(f"noise_rho must be in [0, 1), got {self.noise_rho}")
+        if not 0.0 <= self.lane_keep <= 1.0 or self.lane_keep_dead_zone <= 0:
+            raise ValueError(f"lane_keep must be in [0, 1] and lane_keep_dead_zone > 0 (m), got {self.lane_keep}, "
+                             f"{self.lane_keep_dead_zone}")
         if not 0.0 <= self.gap_heading <= 180.0:
             raise ValueError(f"gap_heading must be in [0, 180] degrees, got {self.gap_heading}")
         if self.num_rollouts < 1 or self.num_steps < 1:
@@ -266,6 +277,8 @@ class SamplerState:
     full_simulated: torch.Tensor | None = None  # [B*R, N]
     road_edges: EdgeSegments | None = None  # road-edge segments of the rows (niva.sim.road_guard), on first use
     centre_lines: EdgeSegments | None = None  # solid yellow centre-line segments of the rows, the same
+    lane_centres: EdgeSegments | None = None  # vehicle lane-centre segments of the rows (niva.sim.lane_keep)
+    lane_candidates: torch.Tensor | None = None  # [B*R, N, k] those nearest each agent, searched every few steps
 
 
 def _repeat_rows(x: torch.Tensor | None, R: int) -> torch.Tensor | None:
@@ -436,6 +449,17 @@ class ClosedLoopSampler:
         action = model.decode_action(o, types, state.last_dx, constrain=model.kinematic_space or opt.constraints)
         if opt.rest_speed > 0:
             action = self._hold_at_rest(pred, types, action)
+        if model.kinematic_space and opt.lane_keep > 0:
+            if state.lane_centres is None:
+                scenes = _rows(state.batch, slice(None, None, R))
+                state = dataclasses.replace(state, lane_centres=token_lane_segments(scenes).repeat_rows(R))
+            if state.lane_candidates is None or k % LANE_REFRESH_STEPS == 0:
+                ahead = state.last_dx.clamp(min=0.0) * (LANE_REFRESH_STEPS / 2)  # half-way to the next search
+                state = dataclasses.replace(state, lane_candidates=lane_candidates(state.last_pose, state.lane_centres,
+                                                                                   ahead))
+            action = steer_to_lane(state.last_pose, action, (types == AgentType.VEHICLE) & state.simulated,
+                                   state.lane_centres, max_curvature(types), opt.lane_keep, opt.lane_keep_dead_zone,
+                                   dt=model.cfg.dt, candidates=state.lane_candidates)
         if model.kinematic_space and opt.safety_gap > 0:
             action = self._keep_gap(state, action)
         if opt.road_guard or opt.centre_line_guard:

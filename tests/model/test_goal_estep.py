@@ -206,8 +206,9 @@ def test_off_the_paper_model_draws_and_hashes_as_before():
     cfg = NivaConfig.profile("cpu")
     assert "estep_goal_weight" not in cfg.hashed_fields()
     at_default = ("estep_goal_weight", "goal_means", "sample_noise_rho", "sample_road_guard_pivot",
-                  "sample_gap_heading", "sample_centre_line_guard", "speed_limit_features",
-                  "style_free_bits_in_finetune", "finetune_style")  # at their defaults in the profile
+                  "sample_centre_line_guard", "speed_limit_features",
+                  "style_free_bits_in_finetune", "finetune_style",
+                  "sample_lane_keep_dead_zone")  # at their defaults in the profile
     assert cfg.hashed_fields() == {k: v for k, v in cfg.to_dict().items() if k not in at_default}
     on = dataclasses.replace(cfg, estep_goal_weight=2.0)
     assert on.hashed_fields()["estep_goal_weight"] == 2.0

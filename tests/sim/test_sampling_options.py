@@ -21,6 +21,7 @@ OPTIONS = [
     ("road_guard_pivot", 0.3, 0.0, dict(sample_road_guard=True), 0.7),
     ("gap_heading", 60.0, 180.0, dict(sample_safety_gap=2.0), 200.0),
     ("centre_line_guard", True, False, {}, None),
+    ("lane_keep", 0.3, 0.0, {}, 1.5),
 ]
 
 
