@@ -29,7 +29,7 @@ import torch
 from niva.data.features import lane_mask
 from niva.data.scenario import MapType
 from niva.model.actions import STANDSTILL_DH, wrap_angle
-from niva.sim.road_guard import EdgeSegments, road_edge_segments, segments_from_polylines
+from niva.sim.road_guard import EdgeSegments, road_edge_segments, segments_from_polylines, stack_rows
 
 MAX_HEADING = 0.8  # rad: lanes running more across than this are not the agent's
 MAX_OFFSET = 2.5  # m: further from every lane of its way an agent is not on a lane (a junction interior, a kerb)
@@ -62,17 +62,8 @@ def scene_lane_segments(maps, origins: torch.Tensor) -> EdgeSegments:
             pts = np.asarray(m.points[m.start[f]: m.start[f + 1], :2], dtype=np.float64)
             if len(pts) >= 2:
                 polys.append(torch.as_tensor(_thin(pts - o, SEGMENT_M), dtype=torch.float32))
-        rows.append(segments_from_polylines([p for p in polys if len(p) >= 2]) if polys else None)
-    S = max([1] + [r.start.shape[1] for r in rows if r is not None])
-
-    def pad(r: EdgeSegments | None) -> EdgeSegments:
-        if r is None:
-            z2, zb = torch.zeros(1, S, 2), torch.zeros(1, S, dtype=torch.bool)
-            return EdgeSegments(z2, z2, zb, z2, z2, zb, zb)
-        n = S - r.start.shape[1]
-        return EdgeSegments(*(torch.nn.functional.pad(x, (0, 0, 0, n) if x.dim() == 3 else (0, n)) for x in r))
-
-    return EdgeSegments(*(torch.cat(xs).to(origins.device) for xs in zip(*(pad(r) for r in rows))))
+        rows.append(segments_from_polylines(polys) if polys else None)
+    return stack_rows(rows, origins.device)
 
 
 def token_lane_segments(batch) -> EdgeSegments:

@@ -146,6 +146,11 @@ def scene_edge_segments(maps, origins: torch.Tensor, centre_lines: bool = False)
                 pts = torch.as_tensor(m.points[m.start[f]: m.start[f + 1], :2], dtype=torch.float64)
                 polys.append((pts - origin[:2].double().cpu()).float())
         rows.append(segments_from_polylines(polys) if polys else None)
+    return stack_rows(rows, origins.device)
+
+
+def stack_rows(rows: list[EdgeSegments | None], device) -> EdgeSegments:
+    """One-row segment sets (None: a scene without any) padded to the longest and stacked into [B, S, ...]."""
     S = max([1] + [r.start.shape[1] for r in rows if r is not None])
 
     def pad(r: EdgeSegments | None) -> EdgeSegments:
@@ -155,8 +160,7 @@ def scene_edge_segments(maps, origins: torch.Tensor, centre_lines: bool = False)
         n = S - r.start.shape[1]
         return EdgeSegments(*(torch.nn.functional.pad(x, (0, 0, 0, n) if x.dim() == 3 else (0, n)) for x in r))
 
-    padded = [pad(r) for r in rows]
-    return EdgeSegments(*(torch.cat(xs).to(origins.device) for xs in zip(*padded)))
+    return EdgeSegments(*(torch.cat(xs).to(device) for xs in zip(*(pad(r) for r in rows))))
 
 
 def box_corners(pose: torch.Tensor, size: torch.Tensor) -> torch.Tensor:

@@ -76,9 +76,10 @@ class SamplerOptions:
     # braking as hard (``niva.model.actions.cap_to_gap``); 0 = only the last-moment cap.
     gap_brake: float = 0.0
     # with the safety gap: only an agent whose heading is within this many degrees of the follower's is its leader;
-    # 180 = any agent in the corridor ahead (the rule as shipped). Why measured: two oncoming cars that each take the
-    # other for their leader stop face to face for good; but they are mostly real conflicts (a car drifted into the
-    # oncoming lanes), and leaving them out trades the stops for collisions (README "Levers").
+    # 180 = any agent in the corridor ahead (the rule as first shipped; the CPU profile has 90 since the lane-keeping
+    # rule). Why measured: two oncoming cars that each take the other for their leader stop face to face for good;
+    # without the lane-keeping rule they are mostly real conflicts (a car drifted into the oncoming lanes) and leaving
+    # them out trades the stops for collisions; with it they are not (README "Levers").
     gap_heading: float = 180.0
     # vehicles' / cyclists' steps never take their box further off the road than it is (niva.sim.road_guard); a
     # rule on top of the learned model like the safety gap, off = the model alone.
