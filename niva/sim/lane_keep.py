@@ -29,7 +29,14 @@ import torch
 from niva.data.features import lane_mask
 from niva.data.scenario import MapType
 from niva.model.actions import STANDSTILL_DH, wrap_angle
-from niva.sim.road_guard import EdgeSegments, road_edge_segments, segments_from_polylines, stack_rows
+from niva.sim.road_guard import (
+    EdgeSegments,
+    nearest_segment_index,
+    road_edge_segments,
+    segments_from_polylines,
+    stack_rows,
+    take_segments,
+)
 
 MAX_HEADING = 0.8  # rad: lanes running more across than this are not the agent's
 MAX_OFFSET = 2.5  # m: further from every lane of its way an agent is not on a lane (a junction interior, a kerb)
@@ -80,11 +87,7 @@ def lane_candidates(pose: torch.Tensor, segs: EdgeSegments, ahead: torch.Tensor 
     p = pose[..., :2]
     if ahead is not None:
         p = p + ahead[..., None] * torch.stack([torch.cos(pose[..., 3]), torch.sin(pose[..., 3])], dim=-1)
-    e = (segs.end - segs.start)[:, None]
-    rel = p[:, :, None] - segs.start[:, None]
-    t = ((rel * e).sum(-1) / (e * e).sum(-1).clamp(min=1e-9)).clamp(0.0, 1.0)
-    d = (rel - t[..., None] * e).norm(dim=-1).masked_fill(~segs.valid[:, None], float("inf"))
-    return d.topk(min(k, d.shape[-1]), dim=-1, largest=False).indices
+    return nearest_segment_index(p, segs, k)
 
 
 def lane_offsets(pose: torch.Tensor, segs: EdgeSegments, candidates: torch.Tensor | None = None
@@ -93,9 +96,7 @@ def lane_offsets(pose: torch.Tensor, segs: EdgeSegments, candidates: torch.Tenso
     [R,N] m, left positive, that lane's direction minus the heading [R,N] rad). ``candidates`` [R,N,k]: the
     segments to look among (:func:`lane_candidates`; default, searched now)."""
     R, N = pose.shape[:2]
-    idx = lane_candidates(pose, segs) if candidates is None else candidates
-    rows = torch.arange(R, device=pose.device)[:, None, None]
-    local = EdgeSegments(*(x[rows, idx].flatten(0, 1) for x in segs))  # rows R*N, [R*N, k, ...]
+    local = take_segments(segs, lane_candidates(pose, segs) if candidates is None else candidates)  # rows R*N
     p = pose[..., :2].reshape(R * N, 1, 2)
     d = local.end - local.start
     length = d.norm(dim=-1).clamp(min=1e-6)

@@ -227,13 +227,22 @@ def _box_offroad(pose: torch.Tensor, size: torch.Tensor, segs: EdgeSegments, sid
     return d.reshape(corners.shape[:-1]).amax(-1)
 
 
-def nearest_segments(points: torch.Tensor, segs: EdgeSegments, k: int) -> EdgeSegments:
-    """The ``k`` segments nearest each point [R,Q,2] (unsigned distance), as rows [R*Q, k, ...]."""
+def nearest_segment_index(points: torch.Tensor, segs: EdgeSegments, k: int) -> torch.Tensor:
+    """Indices [R,Q,k] of the ``k`` valid segments of its row nearest each point [R,Q,2] (unsigned distance)."""
     _, d = _projection(points, segs.start, segs.end)
     d = d.masked_fill(~segs.valid[:, None], float("inf"))
-    idx = d.topk(min(k, d.shape[-1]), dim=-1, largest=False).indices  # [R,Q,k]
-    rows = torch.arange(points.shape[0], device=points.device)[:, None, None]
+    return d.topk(min(k, d.shape[-1]), dim=-1, largest=False).indices
+
+
+def take_segments(segs: EdgeSegments, idx: torch.Tensor) -> EdgeSegments:
+    """The segments ``idx`` [R,Q,k] of each row, as rows [R*Q, k, ...] (one per point)."""
+    rows = torch.arange(idx.shape[0], device=idx.device)[:, None, None]
     return EdgeSegments(*(x[rows, idx].flatten(0, 1) for x in segs))
+
+
+def nearest_segments(points: torch.Tensor, segs: EdgeSegments, k: int) -> EdgeSegments:
+    """The ``k`` segments nearest each point [R,Q,2] (unsigned distance), as rows [R*Q, k, ...]."""
+    return take_segments(segs, nearest_segment_index(points, segs, k))
 
 
 def _with_step(action: torch.Tensor, dh: torch.Tensor, scale: torch.Tensor,
