@@ -37,7 +37,7 @@ SHORT = ("realism", "kinematic", "interactive", "map", "minADE", "collision", "o
 
 
 FLOAT_OPTIONS = ("noise_scale", "safety_gap", "rest_speed", "gap_brake", "noise_rho", "road_guard_pivot", "gap_heading",
-                 "lane_keep", "lane_keep_dead_zone")
+                 "lane_keep", "lane_keep_dead_zone", "red_light_brake")
 
 
 def parse_variant(text: str) -> tuple[str, dict]:

@@ -12,6 +12,11 @@ sample_road_guard: true
 sample_rest_speed: 0.3
 sample_lane_keep: 0.5
 sample_gap_heading: 90.0
+sample_red_light_brake: 3.0
+intention_labels: lane_graph
+estep_likelihood_weight: 0.0
+estep_use_prior: true
+estep_goal_weight: 1.0
 finetune_steps: 900
 finetune_candidates: 8
 finetune_lr: 0.0002

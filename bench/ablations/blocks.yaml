@@ -26,7 +26,9 @@ profiles:
   quick:
     data: {max_val_scenarios: 4}
     train: {profile: cpu, config: {sample_gap_brake: 0.0, sample_lane_keep: 0.0, sample_gap_heading: 180.0,
-                                   finetune_steps: 300},
+                                   sample_red_light_brake: 0.0, intention_labels: none,
+                                   estep_likelihood_weight: 1.0, estep_use_prior: false,
+                                   estep_goal_weight: 0.0, finetune_steps: 300},
             max_steps: 150, device: cpu, torch_threads: 1, tensorboard: false}
     eval: {engine: auto, device: cpu, torch_threads: 1, warmup_scenarios: 0}  # no ms/scenario in this table
   # standard: converged CPU models on this 2-core box, all three jobs in about 2.5 h (README "Ablations").
@@ -47,7 +49,9 @@ profiles:
     # + 4 fine-tuning steps, fresh processes): CPU peak-RSS rise, and GPU memory where a GPU is present. It is
     # not part of a model's fingerprint, so the models stay shared with the other two jobs.
     train: {profile: cpu, config: {sample_gap_brake: 0.0, sample_lane_keep: 0.0, sample_gap_heading: 180.0,
-                                   finetune_steps: 300},
+                                   sample_red_light_brake: 0.0, intention_labels: none,
+                                   estep_likelihood_weight: 1.0, estep_use_prior: false,
+                                   estep_goal_weight: 0.0, finetune_steps: 300},
             device: cpu, torch_threads: 1, tensorboard: false, validate: true,
             plateau_min_delta: 0.2, plateau_evals: 3, reuse_checkpoint: models/niva_cpu_ablation.pt,
             memory_probe_steps: 4}

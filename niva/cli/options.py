@@ -58,7 +58,7 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 # The NivaPolicy keyword arguments the NIVA options set (their dest names).
 _NIVA_OPTIONS = ("n_map", "n_agent", "device", "noise", "noise_scale", "constraints", "safety_gap", "gap_brake",
                  "noise_rho", "road_guard_pivot", "gap_heading", "centre_line_guard", "lane_keep",
-                 "lane_keep_dead_zone",
+                 "lane_keep_dead_zone", "red_light_brake",
                  "road_guard", "rest_speed", "intention", "aggressiveness", "style_direction")
 
 
@@ -108,6 +108,10 @@ def add_niva_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--lane-keep-dead-zone", type=non_negative_float, default=None, metavar="M",
                    help="with --lane-keep: the rule starts M metres off the lane centre, full at 2M (default: the "
                         "checkpoint's sample_lane_keep_dead_zone)")
+    g.add_argument("--red-light-brake", type=non_negative_float, default=None, metavar="B",
+                   help="vehicles/cyclists that can still stop at a red stop line ahead (braking at up to 2B) stop "
+                        "at it, braking at B m/s^2 in time (0 = off; default: the checkpoint's "
+                        "sample_red_light_brake)")
     g.add_argument("--rest-speed", type=non_negative_float, default=None, metavar="V",
                    help="a pedestrian whose expected step is slower than V m/s stands still (0 = off; default: the "
                         "checkpoint's sample_rest_speed)")

@@ -26,6 +26,7 @@ from typing import Protocol, Sequence, runtime_checkable
 import numpy as np
 import torch
 
+from niva.data.lane_graph import manoeuvre_labels
 from niva.data.scenario import MapType, ScenarioArrays, resample_polylines
 
 # Map token type vocabulary: one id per (MapType, subtype). Lane subtypes 0..3, road lines 0..8, road edges 0..2.
@@ -112,6 +113,7 @@ def agent_token_features(
 CONTEXT_FEATURE_DIM = 5
 LEADER_RANGE = 60.0  # m ahead that a leader or a stop line is looked for
 RED_STATES = (1, 2, 4, 5, 7, 8)  # TrafficSignalLaneState: ARROW_STOP/CAUTION, STOP, CAUTION, FLASHING_STOP/CAUTION
+STOP_STATES = (1, 4, 7)  # ARROW_STOP, STOP, FLASHING_STOP: the states a crossing violates (WOSAC's red light)
 
 
 def nearest_leader(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor, max_heading: float | None = None
@@ -158,14 +160,13 @@ def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
     [B,L,3], ``sig_state`` [B,Ts,L], row ``t0 + t`` clamped), identically for logged and simulated steps.
     """
     B, N, T, _ = pose.shape
-    x, y, h = pose[..., 0], pose[..., 1], pose[..., 3]
+    h = pose[..., 3]
     c, s = torch.cos(h), torch.sin(h)
     vel = torch.zeros_like(pose[..., :2])
     ok = valid[..., 1:] & valid[..., :-1]
     vel[..., 1:, :] = torch.where(ok[..., None], (pose[..., 1:, :2] - pose[..., :-1, :2]) / dt,
                                   torch.zeros_like(vel[..., 1:, :]))
     own = vel[..., 0] * c + vel[..., 1] * s  # [B,N,T] longitudinal speed
-    xt, yt = x.transpose(1, 2), y.transpose(1, 2)
     ct, st = c.transpose(1, 2)[..., None], s.transpose(1, 2)[..., None]
     has, gap, j = nearest_leader(pose, valid, size)
     near = gap
@@ -180,21 +181,32 @@ def context_features(pose: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
     else:
         Ts = sig_state.shape[1]
         rows = (torch.arange(T, device=pose.device) + t0).clamp(max=Ts - 1)
-        state = sig_state[:, rows]  # [B,T,L]
-        red = torch.zeros_like(state, dtype=torch.bool)
-        for r in RED_STATES:
-            red |= state == r
-        sx = sig_pose[:, None, None, :, 0] - xt[..., None]  # [B,T,N,L]
-        sy = sig_pose[:, None, None, :, 1] - yt[..., None]
-        slx = ct * sx + st * sy
-        sly = -st * sx + ct * sy
-        facing = torch.cos(sig_pose[:, None, None, :, 2] - h.transpose(1, 2)[..., None]) > 0.7
-        ahead = red[:, :, None, :] & facing & (slx > 0) & (slx < LEADER_RANGE) & (sly.abs() < 2.5)
-        sd = torch.where(ahead, slx, torch.full_like(slx, float("inf"))).min(-1).values
-        has_s = torch.isfinite(sd)
+        has_s, sd = stop_line_ahead(pose, sig_pose, sig_state[:, rows])
         feats += [has_s.float(), torch.where(has_s, sd / 20.0, torch.full_like(sd, 3.0))]
     out = torch.stack(feats, dim=-1).transpose(1, 2)  # [B,N,T,5]
     return out * valid[..., None]
+
+
+def stop_line_ahead(pose: torch.Tensor, sig_pose: torch.Tensor, state: torch.Tensor,
+                    states: tuple[int, ...] = RED_STATES) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nearest stop line ahead whose signal is in ``states`` (default red or yellow): ``(has [B,T,N], distance
+    [B,T,N] in m from the agent's centre along its heading)`` for poses [B,N,T,4], ``sig_pose`` [B,L,3] (stop point
+    and the controlled lane's direction) and the signal states of each step ``state`` [B,T,L]. Ahead: 0 < along <
+    ``LEADER_RANGE``, within 2.5 m sideways, the lane facing the agent's way (cos > 0.7). What the leader features
+    read, and the sampler's red-light rule."""
+    xt, yt, ht = (pose[..., i].transpose(1, 2) for i in (0, 1, 3))  # [B,T,N]
+    ct, st = torch.cos(ht)[..., None], torch.sin(ht)[..., None]
+    lit = torch.zeros_like(state, dtype=torch.bool)
+    for r in states:
+        lit |= state == r
+    sx = sig_pose[:, None, None, :, 0] - xt[..., None]  # [B,T,N,L]
+    sy = sig_pose[:, None, None, :, 1] - yt[..., None]
+    slx = ct * sx + st * sy
+    sly = -st * sx + ct * sy
+    facing = torch.cos(sig_pose[:, None, None, :, 2] - ht[..., None]) > 0.7
+    ahead = lit[:, :, None, :] & facing & (slx > 0) & (slx < LEADER_RANGE) & (sly.abs() < 2.5)
+    sd = torch.where(ahead, slx, torch.full_like(slx, float("inf"))).min(-1).values
+    return torch.isfinite(sd), sd
 
 
 LANE_FEATURE_DIM = 4
@@ -292,6 +304,9 @@ class SceneFeatures:
     sig_pose: np.ndarray  # float32 [L, 3]
     sig_state: np.ndarray  # int64 [T, L]
     sig_valid: np.ndarray  # bool [T, L]
+    # int64 [N]: each agent's lane-graph manoeuvre label (index into lane_graph.MANOEUVRES, -1 = none); only where
+    # the dataset was asked for labels (training with NivaConfig.intention_labels="lane_graph")
+    intention_label: np.ndarray | None = None
 
 
 def _agent_order(arr: ScenarioArrays, max_agents: int) -> np.ndarray:
@@ -505,6 +520,7 @@ class NivaBatch:
     sig_pose: torch.Tensor
     sig_state: torch.Tensor
     sig_valid: torch.Tensor
+    intention_label: torch.Tensor | None = None  # int64 [B, N], -1 = no label (SceneFeatures.intention_label)
 
     def to(self, device) -> "NivaBatch":
         return dataclasses.replace(
@@ -522,7 +538,7 @@ class NivaBatch:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             out[f.name] = v.repeat_interleave(r, dim=0) if isinstance(v, torch.Tensor) else \
-                [s for s in v for _ in range(r)]
+                None if v is None else [s for s in v for _ in range(r)]
         return NivaBatch(**out)
 
     def select_agents(self, index: torch.Tensor) -> "NivaBatch":
@@ -533,6 +549,7 @@ class NivaBatch:
         return dataclasses.replace(
             self, pose=take(self.pose), valid=take(self.valid), size=take(self.size), agent_type=take(self.agent_type),
             agent_mask=take(self.agent_mask), is_sim=take(self.is_sim), track_index=take(self.track_index),
+            intention_label=None if self.intention_label is None else take(self.intention_label),
         )
 
     def truncate(self, num_steps: int) -> "NivaBatch":
@@ -575,16 +592,22 @@ def collate(scenes: Sequence[SceneFeatures]) -> NivaBatch:
         sig_pose=_pad([s.sig_pose for s in scenes], (L, 3), 0.0, np.float32),
         sig_state=_pad([s.sig_state for s in scenes], (T, L), 0, np.int64),
         sig_valid=_pad([s.sig_valid for s in scenes], (T, L), False, bool),
+        intention_label=None if any(s.intention_label is None for s in scenes) else
+        _pad([s.intention_label for s in scenes], (N,), -1, np.int64),
     )
 
 
 class FeatureDataset(torch.utils.data.Dataset):
-    """Wraps any ``Dataset`` / sequence of ``ScenarioArrays`` (e.g. ``ScenarioCache``) into ``SceneFeatures``."""
+    """Wraps any ``Dataset`` / sequence of ``ScenarioArrays`` (e.g. ``ScenarioCache``) into ``SceneFeatures``.
+    ``labels``: also give each scene its agents' lane-graph manoeuvre labels (``lane_graph.manoeuvre_labels``,
+    computed once per scene and kept: about 10 ms a scene)."""
 
-    def __init__(self, scenarios, cfg: FeatureConfig, indices: Sequence[int] | None = None):
+    def __init__(self, scenarios, cfg: FeatureConfig, indices: Sequence[int] | None = None, labels: bool = False):
         self.scenarios = scenarios
         self.cfg = cfg
         self.indices = list(range(len(scenarios))) if indices is None else list(indices)
+        self.labels = labels
+        self._label_cache: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -592,7 +615,12 @@ class FeatureDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> SceneFeatures:
         arr = self.scenarios[self.indices[i]]
         try:
-            return scene_features(arr, self.cfg)
+            scene = scene_features(arr, self.cfg)
+            if self.labels:
+                if i not in self._label_cache:
+                    self._label_cache[i] = manoeuvre_labels(arr, scene.track_index)
+                scene.intention_label = self._label_cache[i]
+            return scene
         except Exception as exc:  # name the scenario in the error
             raise RuntimeError(f"features of scenario {getattr(arr, 'scenario_id', '?')!r} "
                                f"(index {self.indices[i]}): {exc}") from exc

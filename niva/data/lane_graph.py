@@ -1,9 +1,11 @@
 """Which manoeuvre a trajectory performs, read off the map's lane graph (no ground truth needed).
 
-Used by the controllability study (``niva control-study``) to judge rollouts under a forced intention, and to say
-which manoeuvres are *feasible* from an agent's lane, on synthetic and real (WOMD) maps alike: only the lane
-centres, their ``entry_lanes`` / ``exit_lanes``, ``left_neighbors`` / ``right_neighbors`` and the
-``interpolating`` flag (lanes through a junction: "connectors") are read.
+Used by the controllability study (``niva control-study``) to judge rollouts under a forced intention and to say
+which manoeuvres are *feasible* from an agent's lane, and by training with ``NivaConfig.intention_labels=
+"lane_graph"`` (``manoeuvre_labels``: the logged future's label as a training agent's intention code), on
+synthetic and real (WOMD) maps alike: only the lane centres, their ``entry_lanes`` / ``exit_lanes``,
+``left_neighbors`` / ``right_neighbors`` and the ``interpolating`` flag (lanes through a junction: "connectors")
+are read.
 
 Manoeuvres (the synthetic generator's intention names, ``niva.data.synth.agents.INTENTIONS``):
 ``turn_left``, ``straight``, ``turn_right``, ``lane_change_left``, ``lane_change_right``, ``stop``; the
@@ -50,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from niva.data.scenario import MapPolylines, MapType
+from niva.data.scenario import MapPolylines, MapType, ScenarioArrays
 
 MANOEUVRES = ("turn_left", "straight", "turn_right", "lane_change_left", "lane_change_right", "stop")
 OTHER = "other"
@@ -68,6 +70,8 @@ JUNCTION_WAIT = 8.0  # m: a standing agent this close to the end of a lane that 
 REACH_ACCEL = 1.0  # m/s^2: how much faster than its current speed an agent may get within the horizon
 MAX_DEPTH = 12  # lanes along one forward search
 MAX_SIDE_HOPS = 2
+LABELLED_TYPES = (1, 3)  # vehicles and cyclists: the agents that drive on the lanes (WOMD object types)
+MIN_LABEL_STEPS = 40  # logged future steps an agent needs before its future is read as a manoeuvre
 
 
 def wrap_angle(a):
@@ -313,3 +317,44 @@ def end_speed(xy: np.ndarray, valid: np.ndarray | None = None, dt: float = 0.1, 
     d = np.hypot(*np.diff(xy[idx], axis=0).T)
     t = np.diff(idx) * dt
     return float(d.sum() / max(t.sum(), 1e-9))
+
+
+def logged_manoeuvre(arr: ScenarioArrays, graph: LaneGraph, track: int) -> str:
+    """The label of ``track``'s LOGGED future (valid at the current step, with a valid future step): the
+    classifier from its pose now to its last valid pose, with its speed over its last second and the other agents
+    valid at that step as a possible queue ahead."""
+    tr, now = arr.tracks, arr.current_time_index
+    v = tr.valid[track]
+    e = int((np.flatnonzero(v[now + 1:]) + now + 1)[-1])
+    others = [o for o in range(tr.num_tracks) if o != track and tr.valid[o, e]]
+    return graph.classify((tr.x[track, now], tr.y[track, now], tr.heading[track, now]),
+                          (tr.x[track, e], tr.y[track, e], tr.heading[track, e]),
+                          end_speed(np.stack([tr.x[track], tr.y[track]], -1), v),
+                          np.stack([tr.x[others, e], tr.y[others, e]], -1))
+
+
+def labelled_tracks(arr: ScenarioArrays, min_future_steps: int = MIN_LABEL_STEPS) -> np.ndarray:
+    """Track indices whose logged future can be read as a manoeuvre: vehicles and cyclists valid at the current
+    step with at least ``min_future_steps`` valid future steps (the controllability study's agents, less the
+    sim-agent condition)."""
+    tr, now = arr.tracks, arr.current_time_index
+    if now + 1 >= tr.num_steps:
+        return np.zeros(0, np.int64)
+    ok = tr.valid[:, now] & np.isin(tr.object_type, LABELLED_TYPES) & (tr.valid[:, now + 1:].sum(1) >= min_future_steps)
+    return np.flatnonzero(ok)
+
+
+def manoeuvre_labels(arr: ScenarioArrays, tracks: np.ndarray, min_future_steps: int = MIN_LABEL_STEPS) -> np.ndarray:
+    """int64 [len(tracks)]: for each track its logged future's manoeuvre as an index into :data:`MANOEUVRES`,
+    or -1 (no label: not a vehicle or cyclist, too short a future, ``undecided`` or ``other``). The weak labels of
+    ``NivaConfig.intention_labels="lane_graph"``: read off the map, so they exist on WOMD as on synthetic data."""
+    out = np.full(len(tracks), -1, np.int64)
+    wanted = set(int(t) for t in labelled_tracks(arr, min_future_steps))
+    rows = [i for i, t in enumerate(tracks) if int(t) in wanted]
+    if not rows:
+        return out
+    graph = LaneGraph(arr.map)
+    index = {m: k for k, m in enumerate(MANOEUVRES)}
+    for i in rows:
+        out[i] = index.get(logged_manoeuvre(arr, graph, int(tracks[i])), -1)
+    return out

@@ -17,6 +17,7 @@ from typing import Any
 
 import yaml
 
+from niva.data.lane_graph import MANOEUVRES
 from niva.errors import NivaError
 
 # The sampling defaults a checkpoint carries: read at sampling time only, so they never change the trained function
@@ -24,7 +25,8 @@ from niva.errors import NivaError
 SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_constraints", "sample_safety_gap",
                              "sample_road_guard", "sample_rest_speed", "sample_gap_brake",
                              "sample_noise_rho", "sample_road_guard_pivot", "sample_gap_heading",
-                             "sample_centre_line_guard", "sample_lane_keep", "sample_lane_keep_dead_zone"})
+                             "sample_centre_line_guard", "sample_lane_keep", "sample_lane_keep_dead_zone",
+                             "sample_red_light_brake"})
 
 
 
@@ -34,8 +36,10 @@ SAMPLING_FIELDS = frozenset({"sample_noise", "sample_temperature", "sample_const
 HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap_brake", "sample_noise_rho",
                                   "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
                                   "sample_centre_line_guard", "speed_limit_features", "finetune_style",
-                                  "sample_lane_keep", "sample_lane_keep_dead_zone"})
+                                  "sample_lane_keep", "sample_lane_keep_dead_zone", "intention_labels",
+                                  "estep_likelihood_weight", "sample_red_light_brake"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
+INTENTION_LABELS = ("none", "lane_graph")  # NivaConfig.intention_labels
 
 
 class ConfigError(ValueError, NivaError):
@@ -141,6 +145,10 @@ class NivaConfig:
     # weight per step (niva.sim.lane_keep). A rule like the road guard; 0 = off (the learned model alone).
     sample_lane_keep: float = 0.0
     sample_lane_keep_dead_zone: float = 0.15
+    # [choice beyond the paper] a vehicle / cyclist with a red stop line ahead in its lane that it can still stop at
+    # braking at up to twice this (m/s^2) is capped to stop before it, braking at this in time (Gipps' safe speed,
+    # as the safety gap; niva.sim.sampler.Sampler._stop_at_red). A rule like the road guard; 0 = off.
+    sample_red_light_brake: float = 0.0
     # [choice beyond the paper] a pedestrian whose expected step is slower than this (m/s) stands still instead of
     # taking the noisy sample (niva.sim.sampler.Sampler._hold_at_rest). A rule: measured as a lever; 0 = off.
     sample_rest_speed: float = 0.0
@@ -162,6 +170,17 @@ class NivaConfig:
     # copy of the most used one (k-means style splitting, Niva.reset_dead_intentions); 0 = off (the paper).
     intention_reset_every: int = 0
     estep_use_prior: bool = False  # [choice] q(z) = softmax(loglik) as the spec; True adds log pi.
+    # [choice beyond the paper] the weight of the open-loop log-likelihood of the logged steps in the E-step (1 = the
+    # spec). Summed over ~80 teacher-forced steps it is tens of nats that follow whatever separates one agent's next
+    # steps from another's, not its manoeuvre (README "Against the collapse"); 0 leaves q(z) to the prior and the goal
+    # (with estep_use_prior and estep_goal_weight: the posterior of z given the history, the map and the end pose).
+    estep_likelihood_weight: float = 1.0
+    # [choice beyond the paper] weak labels for the intention: "lane_graph" reads each training vehicle's and
+    # cyclist's logged future off the map's lane graph (niva.data.lane_graph.manoeuvre_labels: turn left /
+    # straight / turn right / lane change left / right / stop) and sets q(z) to that code where there is a label
+    # (the E-step keeps the undecided rest), so code k means manoeuvre k instead of collapsing; needs
+    # num_intentions >= 6. "none": the paper's unsupervised E-step for every agent.
+    intention_labels: str = "none"
     # [choice beyond the paper] the goal lever (niva.model.goals): the E-step adds this weight times the log-density
     # of the agent's logged end pose under each intention's goal (a head on the history and map, trained on the
     # assigned intention's goal), so intentions sort agents by where they go; 0 = the paper's E-step.
@@ -215,12 +234,27 @@ class NivaConfig:
         if not 0.0 <= self.sample_lane_keep <= 1.0 or self.sample_lane_keep_dead_zone <= 0:
             raise ConfigError(f"sample_lane_keep must be in [0, 1] and sample_lane_keep_dead_zone > 0 (m), got "
                               f"{self.sample_lane_keep}, {self.sample_lane_keep_dead_zone}")
+        if self.sample_red_light_brake < 0:
+            raise ConfigError(f"sample_red_light_brake must be >= 0 (m/s^2; 0 = off), got "
+                              f"{self.sample_red_light_brake}")
         if not 0.0 <= self.sample_gap_heading <= 180.0:
             raise ConfigError(f"sample_gap_heading must be in [0, 180] degrees, got {self.sample_gap_heading}")
+        if self.estep_likelihood_weight < 0:
+            raise ConfigError(f"estep_likelihood_weight must be >= 0 (1 = the spec's E-step), got "
+                              f"{self.estep_likelihood_weight}")
+        if self.estep_likelihood_weight == 0 and not self.estep_use_prior and self.estep_goal_weight == 0:
+            raise ConfigError("estep_likelihood_weight 0 leaves the E-step nothing to read: set estep_use_prior "
+                              "and/or estep_goal_weight > 0")
         if self.estep_goal_weight < 0:
             raise ConfigError(f"estep_goal_weight must be >= 0 (0 = the paper's E-step), got {self.estep_goal_weight}")
         if self.goal_means not in GOAL_MEANS:
             raise ConfigError(f"goal_means must be one of {GOAL_MEANS}, got {self.goal_means!r}")
+        if self.intention_labels not in INTENTION_LABELS:
+            raise ConfigError(f"intention_labels must be one of {INTENTION_LABELS} ('none' = the paper), "
+                              f"got {self.intention_labels!r}")
+        if self.intention_labels == "lane_graph" and self.num_intentions < len(MANOEUVRES):
+            raise ConfigError(f"intention_labels='lane_graph' needs num_intentions >= {len(MANOEUVRES)} (one code per "
+                              f"manoeuvre: {', '.join(MANOEUVRES)}), got {self.num_intentions}")
         if self.intention_prior not in ("global", "conditional"):
             raise ConfigError(f"intention_prior must be 'global' (paper) or 'conditional', "
                               f"got {self.intention_prior!r}")
@@ -337,6 +371,11 @@ CPU_PROFILE: dict[str, Any] = dict(
     sample_rest_speed=0.3,
     sample_lane_keep=0.5,
     sample_gap_heading=90.0,
+    sample_red_light_brake=3.0,
+    intention_labels="lane_graph",
+    estep_likelihood_weight=0.0,
+    estep_use_prior=True,
+    estep_goal_weight=1.0,
     finetune_steps=900,
     finetune_candidates=8,
     finetune_lr=2e-4,

@@ -5,10 +5,10 @@ compound (the heading drift that bends straight roads into arcs). The fix of the
 rollout fine-tuning, Zhang et al. 2024), in NIVA's continuous action space:
 
 1. *Guided rollout* (no gradient): from the logged history, the model runs closed loop with the E-step's
-   intention and the mean style of the log (``finetune_style`` "prior": a style drawn from N(0, I)); at every
-   step it draws ``K`` candidate actions from its own predictive distribution and executes the one whose pose is
-   closest to the logged pose of that step. The rollout stays near the log but visits the states the model itself
-   produces.
+   intention (the lane-graph label's code where ``intention_labels`` gives one) and the mean style of the log
+   (``finetune_style`` "prior": a style drawn from N(0, I)); at every step it draws ``K`` candidate actions from
+   its own predictive distribution and executes the one whose pose is closest to the logged pose of that step.
+   The rollout stays near the log but visits the states the model itself produces.
 2. *Targets* (``finetune_target``): "best" (default) - the executed closest-of-K action itself, so the model
    raises the likelihood of its own best-tracking step from the states it visits (a plausible step, on its own
    support; a winner-takes-all form of CAT-K's "closest token" target); or "recovery" - the action from each
@@ -43,7 +43,7 @@ def guided_rollout(model, batch: NivaBatch, candidates: int, generator: torch.Ge
     was = model.training
     model.train(False)
     try:
-        z = model.infer_intention(batch).argmax(-1)
+        z = model.labelled_posterior(batch, model.infer_intention(batch)).argmax(-1)
         b, _ = model.infer_style(batch)
         if cfg.finetune_style == "prior":  # drive with a style drawn as sampling draws it
             b = torch.randn(b.shape, generator=generator, device=b.device, dtype=b.dtype)

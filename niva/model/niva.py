@@ -1022,12 +1022,16 @@ class Niva(nn.Module):
                         target_valid: torch.Tensor, log_prior: torch.Tensor | None = None,
                         goal_ll: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """``q(z)`` [B,N,K] (spec section 6): the softmax over intentions of the open-loop log-likelihood of the
-        targets (dropout off), plus ``log p(z)`` with ``cfg.estep_use_prior`` (``log_prior`` [B,N,K] when the
-        caller has it, else computed here), plus ``cfg.estep_goal_weight`` times the goal's log-density under each
+        targets (dropout off; times ``cfg.estep_likelihood_weight``, 1 = the spec, 0 leaves it out), plus
+        ``log p(z)`` with ``cfg.estep_use_prior`` (``log_prior`` [B,N,K] when the caller has it, else computed
+        here), plus ``cfg.estep_goal_weight`` times the goal's log-density under each
         intention where the agent has a goal (``goal_ll``: ``goal_log_likelihood``'s pair when the caller has it).
         One definition for training (``loss``) and inference."""
         with self._eval_mode():
-            ll = self._open_loop_loglik(batch, tokens.detach(), target, target_valid)
+            B, N = batch.agent_mask.shape
+            weight = self.cfg.estep_likelihood_weight
+            ll = weight * self._open_loop_loglik(batch, tokens.detach(), target, target_valid) if weight > 0 else \
+                tokens.new_zeros(B, N, self.cfg.num_intentions)
             prior_needed = self.cfg.estep_use_prior and log_prior is None and self.intention_cond is not None
             goal_needed = self.goal_head is not None and goal_ll is None
             query = self.map_query(batch, tokens=tokens) if prior_needed or goal_needed else None
@@ -1038,6 +1042,16 @@ class Niva(nn.Module):
                 g_ll, ok = self.goal_log_likelihood(batch, tokens=tokens, query=query) if goal_ll is None else goal_ll
                 ll = ll + self.cfg.estep_goal_weight * torch.where(ok[..., None], g_ll.detach(), 0.0)
         return torch.softmax(ll.float(), dim=-1)
+
+    def labelled_posterior(self, batch: NivaBatch, q_z: torch.Tensor) -> torch.Tensor:
+        """``q_z`` [B,N,K] with the weak intention labels (``cfg.intention_labels``, ``batch.intention_label``):
+        a labelled agent's q(z) is one-hot on its manoeuvre's code, the others keep the E-step's. Unchanged under
+        "none" (the paper) or for a batch without labels (validation, sampling)."""
+        labels = batch.intention_label
+        if self.cfg.intention_labels == "none" or labels is None:
+            return q_z
+        onehot = F.one_hot(labels.clamp(min=0), q_z.shape[-1]).to(q_z.dtype)
+        return torch.where((labels >= 0)[..., None], onehot, q_z)
 
     @contextmanager
     def _eval_mode(self) -> Iterator[None]:
@@ -1152,7 +1166,7 @@ class Niva(nn.Module):
         goal_ll = None
         if self.goal_head is not None:  # the goal of the log (fine-tuning) or of the batch itself
             goal_ll = self.goal_log_likelihood(batch, ctx, tokens, target_pose, target_valid, query)
-        q_z = self.estep_intention(batch, tokens, target, tv, log_prior, goal_ll)
+        q_z = self.labelled_posterior(batch, self.estep_intention(batch, tokens, target, tv, log_prior, goal_ll))
         k_star = q_z.argmax(dim=-1)
         # q(b), reparameterised
         m, lv = self.infer_style(batch, tokens)

@@ -291,7 +291,7 @@ def _load_data(cfg: NivaConfig, train_cache, val_cache, data_ratio: float, proc:
     indices = subset_indices(len(train_set), data_ratio, cfg.seed)
     if len(indices) < proc.world:
         raise ConfigError(f"{len(indices)} training scenarios for {proc.world} processes")
-    features = FeatureDataset(train_set, cfg, indices)
+    features = FeatureDataset(train_set, cfg, indices, labels=cfg.intention_labels == "lane_graph")
     per_rank = max(1, cfg.batch_size // proc.world)
     sampler = DistributedSampler(features, num_replicas=proc.world, rank=proc.rank, shuffle=True, seed=cfg.seed,
                                  drop_last=True)

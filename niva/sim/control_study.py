@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from niva.data.features import collate, nearest_leader, scene_features
-from niva.data.lane_graph import MANOEUVRES, LaneGraph, end_speed, wrap_angle
+from niva.data.lane_graph import MANOEUVRES, LaneGraph, end_speed, logged_manoeuvre, wrap_angle
 from niva.data.scenario import CURRENT_TIME_INDEX, ScenarioArrays
 from niva.sim.batch import build_batch, scenario_seed, signal_schedule
 from niva.sim.niva_policy import NivaPolicy
@@ -166,20 +166,15 @@ class LoggedFuture:
 
 def logged_future(arr: ScenarioArrays, graph: LaneGraph, track: int) -> LoggedFuture:
     """The :class:`LoggedFuture` of ``track`` (valid now, with at least one valid future step): its end point in
-    its frame at the current step and the lane-graph label of how it got there (the other agents valid at the end
-    step count as a queue ahead)."""
+    its frame at the current step and the lane-graph label of how it got there (``logged_manoeuvre``)."""
     tr, now = arr.tracks, arr.current_time_index
     v = tr.valid[track]
     e = int((np.flatnonzero(v[now + 1:]) + now + 1)[-1])
     x0, y0, h0 = float(tr.x[track, now]), float(tr.y[track, now]), float(tr.heading[track, now])
     dx, dy = float(tr.x[track, e]) - x0, float(tr.y[track, e]) - y0
     c, s = np.cos(h0), np.sin(h0)
-    others = [o for o in range(tr.num_tracks) if o != track and tr.valid[o, e]]
-    label = graph.classify((x0, y0, h0), (tr.x[track, e], tr.y[track, e], tr.heading[track, e]),
-                           end_speed(np.stack([tr.x[track], tr.y[track]], -1), v),
-                           np.stack([tr.x[others, e], tr.y[others, e]], -1))
     turn = float(wrap_angle(float(tr.heading[track, e]) - h0))
-    return LoggedFuture(e, (c * dx + s * dy, -s * dx + c * dy), turn, label)
+    return LoggedFuture(e, (c * dx + s * dy, -s * dx + c * dy), turn, logged_manoeuvre(arr, graph, track))
 
 
 def study_rows(arr: ScenarioArrays, min_future_steps: int) -> np.ndarray:

@@ -60,7 +60,7 @@ class NivaPolicy(Policy):
                  gap_brake: float | None = None, noise_rho: float | None = None,
                  road_guard_pivot: float | None = None, gap_heading: float | None = None,
                  centre_line_guard: bool | str | None = None, lane_keep: float | None = None,
-                 lane_keep_dead_zone: float | None = None,
+                 lane_keep_dead_zone: float | None = None, red_light_brake: float | None = None,
                  intention: str | int | None = None, aggressiveness: str | float | None = None,
                  style_direction: str | os.PathLike | None = None, rows_per_call: int | None = None):
         self.device = resolve_device(device)
@@ -87,7 +87,9 @@ class NivaPolicy(Policy):
                                                          else _flag(centre_line_guard)),
                                       lane_keep=float(cfg.sample_lane_keep if lane_keep is None else lane_keep),
                                       lane_keep_dead_zone=float(cfg.sample_lane_keep_dead_zone if lane_keep_dead_zone
-                                                                is None else lane_keep_dead_zone))
+                                                                is None else lane_keep_dead_zone),
+                                      red_light_brake=float(cfg.sample_red_light_brake if red_light_brake is None
+                                                            else red_light_brake))
         from niva.sim.control import StyleDirection, ensure_style_direction, parse_per_agent
 
         self.intention = {k: int(v) for k, v in parse_per_agent(intention, int).items()}
@@ -197,6 +199,8 @@ class NivaPolicy(Policy):
         if opt.lane_keep > 0:  # the same
             out["lane_keep"] = opt.lane_keep
             out["lane_keep_dead_zone"] = opt.lane_keep_dead_zone
+        if opt.red_light_brake > 0:  # the same
+            out["red_light_brake"] = opt.red_light_brake
         if self.intention:
             out["intention"] = {("all" if k is None else str(k)): v for k, v in self.intention.items()}
         if self.aggressiveness:

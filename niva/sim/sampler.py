@@ -37,7 +37,14 @@ from typing import Literal
 import numpy as np
 import torch
 
-from niva.data.features import NivaBatch, centre_line_token_mask, nearest_leader, take_agents
+from niva.data.features import (
+    STOP_STATES,
+    NivaBatch,
+    centre_line_token_mask,
+    nearest_leader,
+    stop_line_ahead,
+    take_agents,
+)
 from niva.data.scenario import AgentType
 from niva.model.actions import actions_to_world, cap_to_gap, is_kinematic, max_curvature, world_to_actions
 from niva.sim.lane_keep import REFRESH_STEPS as LANE_REFRESH_STEPS
@@ -98,6 +105,12 @@ class SamplerOptions:
     # or the oncoming corridor, where the safety gap stops them and the traffic behind them (README "Levers").
     lane_keep: float = 0.0
     lane_keep_dead_zone: float = 0.15
+    # kinematic agents with a red stop line ahead in their lane (``niva.data.features.stop_line_ahead``, the
+    # ARROW_STOP / STOP / FLASHING_STOP states) that they can still stop at braking at up to twice this many m/s^2
+    # are capped to stop at it, braking at this in time (Gipps' safe speed, as the safety gap); one that cannot is
+    # committed and goes on. 0 = off (the model alone). Why: the learned stops at red lights leave about 2 % of the
+    # rollouts' agents crossing on red, where the log has none (README "Levers").
+    red_light_brake: float = 0.0
     # a pedestrian whose expected step (the model's mean, before noise) is slower than this many m/s stands still
     # instead of taking the noisy sample; 0 = off (the model alone). A rule like the two above: see `_hold_at_rest`.
     rest_speed: float = 0.0
@@ -115,6 +128,8 @@ class SamplerOptions:
             raise ValueError(f"road_guard_pivot must be in [0, 0.5] (of the box length), got {self.road_guard_pivot}")
         if not 0.0 <= self.noise_rho < 1.0:
             raise ValueError(f"noise_rho must be in [0, 1), got {self.noise_rho}")
+        if self.red_light_brake < 0:
+            raise ValueError(f"red_light_brake must be >= 0 (m/s^2), got {self.red_light_brake}")
         if not 0.0 <= self.lane_keep <= 1.0 or self.lane_keep_dead_zone <= 0:
             raise ValueError(f"lane_keep must be in [0, 1] and lane_keep_dead_zone > 0 (m), got {self.lane_keep}, "
                              f"{self.lane_keep_dead_zone}")
@@ -463,6 +478,8 @@ class ClosedLoopSampler:
                                    dt=model.cfg.dt, candidates=state.lane_candidates)
         if model.kinematic_space and opt.safety_gap > 0:
             action = self._keep_gap(state, action)
+        if model.kinematic_space and opt.red_light_brake > 0:
+            action = self._stop_at_red(state, action)
         if opt.road_guard or opt.centre_line_guard:
             if opt.road_guard and state.road_edges is None:
                 scenes = _rows(state.batch, slice(None, None, R))  # rows are scene-major: one per scene
@@ -546,6 +563,24 @@ class ClosedLoopSampler:
         apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
         return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, opt.safety_gap,
                           brake=opt.gap_brake, dt=self.model.cfg.dt)
+
+    def _stop_at_red(self, state: SamplerState, action: torch.Tensor) -> torch.Tensor:
+        """Cap kinematic agents' longitudinal steps so they stop before a red stop line ahead in their lane (the
+        signal state of the step being emitted), braking at ``red_light_brake`` in time; an agent that would need
+        more than twice that to stop (already at the line, too fast) is committed and keeps its step."""
+        opt, batch = self.options, state.batch
+        if batch.sig_pose.shape[1] == 0:
+            return action
+        row = min(state.history_len + state.k, state.sig_state.shape[1] - 1)
+        has, dist = stop_line_ahead(state.last_pose[:, :, None], batch.sig_pose, state.sig_state[:, row:row + 1],
+                                    STOP_STATES)
+        gap = dist[:, 0] - 0.5 * batch.size[..., 0]  # front bumper to the line [BR, N]
+        speed = state.last_dx.clamp(min=0.0) / self.model.cfg.dt
+        can_stop = speed**2 <= 2.0 * (2.0 * opt.red_light_brake) * gap.clamp(min=1e-3)
+        apply = has[:, 0] & can_stop & (gap > 0) & self.model.kinematic_mask(batch.agent_type) & state.simulated
+        gap = torch.where(apply, gap, torch.zeros_like(gap))
+        return cap_to_gap(action, gap, torch.zeros_like(gap), apply, 0.0, brake=opt.red_light_brake,
+                          dt=self.model.cfg.dt)
 
     def _set_signals(self, state: SamplerState, t: int, signal_state: torch.Tensor) -> SamplerState:
         """``state`` with signal rows t.. (held until the next update) set to the harness's states [B, L] of step t:

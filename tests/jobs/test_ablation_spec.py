@@ -197,7 +197,9 @@ def test_standard_profile_is_valid_and_measures_enough(job):
     # the ablations' sampling defaults and fine-tuning length, pinned: the committed ablation default's (the shipped
     # file until 2026-12-20), so that a change of the CPU profile does not retrain or re-rank the tables
     assert spec.train.config == {"sample_gap_brake": 0.0, "sample_lane_keep": 0.0, "sample_gap_heading": 180.0,
-                                 "finetune_steps": 300}
+                                 "sample_red_light_brake": 0.0, "intention_labels": "none",
+                                 "estep_likelihood_weight": 1.0, "estep_use_prior": False,
+                                 "estep_goal_weight": 0.0, "finetune_steps": 300}
     assert spec.schedule.slots == 2 and spec.report.compare == ("realism_meta_metric", "min_ade")
     assert spec.train.ratio_budget == "epochs"  # the paper's setup
 

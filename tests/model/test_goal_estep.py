@@ -144,6 +144,33 @@ def test_the_open_loop_intention_likelihood_is_what_the_estep_softmaxes():
     torch.testing.assert_close(torch.softmax(ll, -1)[seen], model.infer_intention(batch)[seen])
 
 
+def test_the_likelihood_weight_scales_the_open_loop_term_and_zero_leaves_prior_and_goal():
+    assert NivaConfig().estep_likelihood_weight == 1.0  # the spec's E-step
+    with pytest.raises(ConfigError, match="estep_likelihood_weight"):
+        NivaConfig(estep_likelihood_weight=-1.0)
+    with pytest.raises(ConfigError, match="nothing to read"):
+        NivaConfig(estep_likelihood_weight=0.0)
+    model = _goal_model(intention_prior="conditional", estep_use_prior=True, estep_goal_weight=2.0)
+    model.eval()
+    batch = batch_of(scenes(), model.cfg)
+    ll, seen = model.intention_log_likelihood(batch)
+    g_ll, has_goal = model.goal_log_likelihood(batch)
+    goal_term = 2.0 * torch.where(has_goal[..., None], g_ll, 0.0)
+    log_p = model.intention_log_prior(batch)
+    for weight in (0.0, 0.5):
+        model.cfg = model.cfg.replace(estep_likelihood_weight=weight)
+        want = torch.softmax(weight * ll + log_p + goal_term, -1)
+        torch.testing.assert_close(model.infer_intention(batch)[seen], want[seen], atol=1e-5, rtol=1e-4)
+    # weight 0: the logged steps between "now" and the end pose no longer count (only the end pose, by the goal)
+    model.cfg = model.cfg.replace(estep_likelihood_weight=0.0)
+    poisoned = dataclasses.replace(batch, pose=batch.pose.clone())
+    poisoned.pose[:, :, 12:-1, :2] += 3.0
+    now = batch.valid[:, :, 10] & batch.agent_mask
+    torch.testing.assert_close(model.infer_intention(poisoned)[now], model.infer_intention(batch)[now])
+    model.cfg = model.cfg.replace(estep_likelihood_weight=1.0)
+    assert not torch.allclose(model.infer_intention(poisoned)[now], model.infer_intention(batch)[now])
+
+
 def test_restarted_intentions_copy_the_goal_component_a_little_off():
     model = _goal_model(intention_reset_every=10)
     model.intention_usage.copy_(torch.tensor([0.0, 95.0, 5.0]))
@@ -203,12 +230,14 @@ def test_off_the_paper_model_draws_and_hashes_as_before():
     mine = dict(goal.named_parameters())
     for name, p in paper.named_parameters():  # the goal head is built last: every other parameter draws the same
         assert torch.equal(p, mine[name]), name
-    cfg = NivaConfig.profile("cpu")
+    cfg = NivaConfig.profile("cpu").replace(estep_goal_weight=0.0, intention_labels="none",
+                                            estep_likelihood_weight=1.0)  # the profile before the labels
     assert "estep_goal_weight" not in cfg.hashed_fields()
     at_default = ("estep_goal_weight", "goal_means", "sample_noise_rho", "sample_road_guard_pivot",
                   "sample_centre_line_guard", "speed_limit_features",
                   "style_free_bits_in_finetune", "finetune_style",
-                  "sample_lane_keep_dead_zone")  # at their defaults in the profile
+                  "sample_lane_keep_dead_zone", "intention_labels",
+                  "estep_likelihood_weight")  # at their defaults in the profile
     assert cfg.hashed_fields() == {k: v for k, v in cfg.to_dict().items() if k not in at_default}
     on = dataclasses.replace(cfg, estep_goal_weight=2.0)
     assert on.hashed_fields()["estep_goal_weight"] == 2.0

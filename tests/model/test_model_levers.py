@@ -618,3 +618,108 @@ def test_rest_rule_holds_standing_pedestrians_and_nothing_else():
     assert bool((moved[others] > 0).all())  # vehicles and cyclists are never held
     # off (the default): the sampler is the model alone
     assert SamplerOptions().rest_speed == 0.0
+
+
+def test_lane_graph_labels_set_the_posterior_of_labelled_agents_only():
+    from niva.model.finetune import guided_rollout
+
+    assert NivaConfig().intention_labels == "none"  # the paper's unsupervised E-step
+    with pytest.raises(ValueError, match="intention_labels"):
+        NivaConfig(intention_labels="truth")
+    with pytest.raises(ValueError, match="num_intentions >= 6"):
+        NivaConfig(intention_labels="lane_graph", num_intentions=3)
+    model = tiny_model(num_intentions=6, intention_prior="conditional", intention_labels="lane_graph")
+    plain = tiny_model(num_intentions=6, intention_prior="conditional")
+    plain.load_state_dict(model.state_dict())
+    batch = batch_for(model, scenarios(2))
+    B, N = batch.agent_mask.shape
+    labels = torch.full((B, N), -1, dtype=torch.long)
+    labels[0, 0], labels[1, 1] = 4, 2
+    labelled = dataclasses.replace(batch, intention_label=labels)
+    q = model.infer_intention(labelled)
+    post = model.labelled_posterior(labelled, q)
+    assert post[0, 0].tolist() == [0, 0, 0, 0, 1, 0] and post[1, 1].tolist() == [0, 0, 1, 0, 0, 0]
+    other = labels < 0
+    torch.testing.assert_close(post[other], q[other])  # the E-step's for the unlabelled
+    torch.testing.assert_close(plain.labelled_posterior(labelled, q), q)  # "none" ignores labels
+    torch.testing.assert_close(model.labelled_posterior(batch, q), q)  # a batch without labels (validation)
+    # the loss: KL(one-hot || p) = -log p(label) for a labelled agent, so the labels change kl_z and train the prior
+    with torch.no_grad():
+        model.intention_cond.mlp.fc2.weight.normal_(0.0, 1.0)  # break the uniform start
+    q = model.infer_intention(labelled)
+    post = model.labelled_posterior(labelled, q)
+    log_p = model.intention_log_prior(labelled)
+    _, agents = model.intention_log_likelihood(labelled)
+    assert agents[0, 0] and agents[1, 1]
+    kl = (post * (post.clamp(min=1e-12).log() - log_p)).sum(-1)
+    torch.testing.assert_close(kl[0, 0], -log_p[0, 0, 4])
+    _, logs_lab = model.loss(labelled, sample_style=False)
+    torch.testing.assert_close(logs_lab["kl_z"], kl[agents].mean(), atol=1e-4, rtol=1e-4)
+    _, logs_plain = model.loss(batch, sample_style=False)
+    assert float(logs_plain["kl_z"]) != pytest.approx(float(logs_lab["kl_z"]))
+    # the guided rollouts of fine-tuning drive a labelled agent with its label's code
+    seen = {}
+    real = model.init_cache
+
+    def spy(ctx, pose, valid, z, b, **kw):
+        seen["z"] = z.clone()
+        return real(ctx, pose, valid, z, b, **kw)
+
+    model.init_cache = spy
+    guided_rollout(model, labelled, candidates=2, generator=torch.Generator().manual_seed(0))
+    assert int(seen["z"][0, 0]) == 4 and int(seen["z"][1, 1]) == 2
+    torch.testing.assert_close(seen["z"][other], q.argmax(-1)[other])
+
+
+def test_training_with_lane_graph_labels_feeds_them_to_the_loss(tmp_path, monkeypatch):
+    from synth_fixtures import tiny_scenario
+
+    from niva.data.scenario import scenario_from_proto
+    from niva.model.niva import Niva
+    from niva.model.train import train
+
+    arrs = [scenario_from_proto(tiny_scenario(i, seed=3, split="training")[0]) for i in range(2)]
+    seen = []
+    real = Niva.labelled_posterior
+
+    def spy(self, batch, q_z):
+        seen.append(batch.intention_label)
+        return real(self, batch, q_z)
+
+    monkeypatch.setattr(Niva, "labelled_posterior", spy)
+    cfg = NivaConfig.profile("tiny").replace(max_steps=2, num_intentions=6, intention_labels="lane_graph",
+                                             finetune_steps=1, eval_every=1000, checkpoint_every=1000)
+    assert train(cfg, train_cache=arrs, out_dir=tmp_path, progress=False, tensorboard=False).steps == 3
+    labelled = [x for x in seen if x is not None]
+    assert len(labelled) >= 3 and all((x >= 0).any() for x in labelled)  # pretraining and fine-tuning batches
+
+
+def test_red_light_rule_stops_vehicles_before_a_red_line_they_can_stop_at():
+    from niva.data.features import STOP_STATES
+
+    model = tiny_model(action_space="kinematic")
+    batch = batch_for(model, scenarios(2))
+    now = int(batch.current_index[0])
+    B, N = batch.agent_mask.shape
+    line_x = batch.pose[:, 0, now, 0] + 20.0  # a red stop line 20 m ahead of agent 0, in its lane (y = 0)
+    sig_pose = torch.zeros(B, 1, 3)
+    sig_pose[:, 0, 0] = line_x
+    sig_pose[:, 0, 1] = batch.pose[:, 0, now, 1]
+    T = batch.sig_state.shape[1]
+    batch = dataclasses.replace(batch, sig_pose=sig_pose, sig_state=torch.full((B, T, 1), STOP_STATES[1]),
+                                sig_valid=torch.ones(B, T, 1, dtype=torch.bool))
+    opts = SamplerOptions(num_rollouts=4, num_steps=40, noise="fresh")
+    free = ClosedLoopSampler(model, opts).sample(batch, [1, 2])
+    ruled = ClosedLoopSampler(model, dataclasses.replace(opts, red_light_brake=3.0)).sample(batch, [1, 2])
+    front = 0.5 * batch.size[:, 0, 0][:, None, None]  # agent 0's half length [B,1,1]
+
+    def overshoot(res):  # how far agent 0's front bumper gets past the line, in the rollouts that keep to its lane
+        path = res.pose[:, :, 0]  # [B, R, T, 4]
+        in_lane = ((path[..., 1] - sig_pose[:, None, None, 0, 1]).abs().amax(-1) < 2.5) & \
+            (path[..., 3].abs().amax(-1) < 0.7)
+        over = (path[..., 0] + front - line_x[:, None, None]).amax(-1)
+        return over[in_lane]
+
+    assert float(overshoot(free).max()) > 1.0  # the model alone drives over it
+    kept = overshoot(ruled)
+    assert len(kept) >= 3 and float(kept.max()) <= 1e-2  # with the rule every rollout in the lane stops before it

@@ -22,6 +22,7 @@ OPTIONS = [
     ("gap_heading", 60.0, 180.0, dict(sample_safety_gap=2.0), 200.0),
     ("centre_line_guard", True, False, {}, None),
     ("lane_keep", 0.3, 0.0, {}, 1.5),
+    ("red_light_brake", 3.0, 0.0, {}, -1.0),
 ]
 
 
