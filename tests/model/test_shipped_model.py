@@ -38,7 +38,8 @@ def test_standing_vehicles_stay_nearly_put_and_moving_ones_keep_moving(rows):
     veh = [r for r in rows if r["type"] == "vehicle" and r["stationary_history"] and r.get("log_stays_put")]
     moving = [r for r in rows if r["type"] == "vehicle" and r.get("log_mean_speed", 0) > 3.0]
     assert veh and moving
-    # measured on the benchmark: 1.13 m for the 14 such vehicles (README); the target is <= 1 m
+    # measured on the benchmark: 1.45 m for the 14 such vehicles (README, 2026-12-22 evening); the target is
+    # <= 1 m over all stationary agents (0.58 m)
     assert np.mean([r["sim_final_displacement"] for r in veh]) < 2.5
     assert np.mean([r["sim_mean_speed"] for r in moving]) > 0.6 * np.mean([r["log_mean_speed"] for r in moving])
     assert s["all"]["sim_loop_fraction"] < 0.05  # no spirals
