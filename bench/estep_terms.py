@@ -21,11 +21,13 @@ import numpy as np
 import torch
 
 from niva.data.features import collate, scene_features
-from niva.data.lane_graph import MANOEUVRES, labelled_tracks, manoeuvre_labels
+from niva.data.lane_graph import MANOEUVRES, manoeuvre_labels
 from niva.model.checkpoint import load_checkpoint
 from niva.sim.control import training_scenarios
 from niva.sim.control_stats import nmi
-from niva.sim.control_study import load_truth
+from niva.sim.control_study import load_truth, study_rows
+
+MIN_FUTURE_STEPS = 40  # as the controllability study
 
 
 @torch.no_grad()
@@ -44,10 +46,10 @@ def term_scores(model, scenarios, truth: dict, batch_size: int = 8):
         goal = model.goal_log_likelihood(batch)[0] if model.goal_head is not None else torch.zeros_like(ll)
         for b, (arr, scene) in enumerate(zip(chunk, scenes)):
             labels = manoeuvre_labels(arr, scene.track_index)
-            studied = set(labelled_tracks(arr).tolist())
+            studied = set(study_rows(arr, MIN_FUTURE_STEPS).tolist())
             for j, t in enumerate(scene.track_index.tolist()):
                 key = (arr.scenario_id, int(arr.tracks.object_id[t]))
-                if t not in studied or not arr.is_sim_agent[t] or key not in truth:
+                if t not in studied or key not in truth:
                     continue
                 true.append(truth[key][1])
                 label.append(int(labels[j]))

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from niva.data.scenario import MapPolylines, MapType, ScenarioArrays
+from niva.data.scenario import AgentType, MapPolylines, MapType, ScenarioArrays
 
 MANOEUVRES = ("turn_left", "straight", "turn_right", "lane_change_left", "lane_change_right", "stop")
 OTHER = "other"
@@ -70,7 +70,7 @@ JUNCTION_WAIT = 8.0  # m: a standing agent this close to the end of a lane that 
 REACH_ACCEL = 1.0  # m/s^2: how much faster than its current speed an agent may get within the horizon
 MAX_DEPTH = 12  # lanes along one forward search
 MAX_SIDE_HOPS = 2
-LABELLED_TYPES = (1, 3)  # vehicles and cyclists: the agents that drive on the lanes (WOMD object types)
+LABELLED_TYPES = (AgentType.VEHICLE, AgentType.CYCLIST)  # the agents that drive on the lanes
 MIN_LABEL_STEPS = 40  # logged future steps an agent needs before its future is read as a manoeuvre
 
 

@@ -25,14 +25,22 @@ import numpy as np
 import torch
 
 from niva.data.features import collate, nearest_leader, scene_features
-from niva.data.lane_graph import MANOEUVRES, LaneGraph, end_speed, logged_manoeuvre, wrap_angle
-from niva.data.scenario import CURRENT_TIME_INDEX, ScenarioArrays
+from niva.data.lane_graph import (
+    LABELLED_TYPES,
+    MANOEUVRES,
+    LaneGraph,
+    end_speed,
+    labelled_tracks,
+    logged_manoeuvre,
+    wrap_angle,
+)
+from niva.data.scenario import CURRENT_TIME_INDEX, AgentType, ScenarioArrays
 from niva.sim.batch import build_batch, scenario_seed, signal_schedule
 from niva.sim.niva_policy import NivaPolicy
 from niva.sim.rollouts import Rollouts
 from niva.sim.sampler import Controls
 
-STUDY_TYPES = {1: "vehicle", 3: "cyclist"}
+STUDY_TYPES = {t: AgentType(t).name.lower() for t in LABELLED_TYPES}  # vehicle, cyclist
 DT = 0.1
 FREE_GAP = 30.0  # m: a step with no leader this close (bumper gap) is free flow
 HEADWAY_MIN_SPEED = 2.0  # m/s: time headway gap / speed only where the agent moves at least this fast
@@ -178,13 +186,11 @@ def logged_future(arr: ScenarioArrays, graph: LaneGraph, track: int) -> LoggedFu
 
 
 def study_rows(arr: ScenarioArrays, min_future_steps: int) -> np.ndarray:
-    """Track indices of the studied agents of a scenario: vehicles and cyclists valid at the current step with at
-    least ``min_future_steps`` valid logged future steps."""
-    tr = arr.tracks
-    now = arr.current_time_index
-    fut = tr.valid[:, now + 1:].sum(1)
-    ok = arr.is_sim_agent & np.isin(tr.object_type, list(STUDY_TYPES)) & (fut >= min_future_steps)
-    return np.flatnonzero(ok)
+    """Track indices of the studied agents of a scenario: the sim agents among the tracks whose logged future the
+    lane graph can read (``lane_graph.labelled_tracks``: vehicles and cyclists valid at the current step with at
+    least ``min_future_steps`` valid logged future steps)."""
+    rows = labelled_tracks(arr, min_future_steps)
+    return rows[arr.is_sim_agent[rows]]
 
 
 @torch.no_grad()
