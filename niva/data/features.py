@@ -597,6 +597,14 @@ def collate(scenes: Sequence[SceneFeatures]) -> NivaBatch:
     )
 
 
+def attach_intention_labels(scene: SceneFeatures, arr: ScenarioArrays) -> SceneFeatures:
+    """``scene`` (changed in place and returned) with its agents' weak intention labels read off the lane graph
+    (``lane_graph.manoeuvre_labels`` of ``arr``, the scenario it was made from): what training with
+    ``NivaConfig.intention_labels="lane_graph"`` feeds, and what inference from a logged future reads."""
+    scene.intention_label = manoeuvre_labels(arr, scene.track_index)
+    return scene
+
+
 class FeatureDataset(torch.utils.data.Dataset):
     """Wraps any ``Dataset`` / sequence of ``ScenarioArrays`` (e.g. ``ScenarioCache``) into ``SceneFeatures``.
     ``labels``: also give each scene its agents' lane-graph manoeuvre labels (``lane_graph.manoeuvre_labels``,
@@ -618,7 +626,8 @@ class FeatureDataset(torch.utils.data.Dataset):
             scene = scene_features(arr, self.cfg)
             if self.labels:
                 if i not in self._label_cache:
-                    self._label_cache[i] = manoeuvre_labels(arr, scene.track_index)
+                    attach_intention_labels(scene, arr)
+                    self._label_cache[i] = scene.intention_label
                 scene.intention_label = self._label_cache[i]
             return scene
         except Exception as exc:  # name the scenario in the error

@@ -280,8 +280,10 @@ def run_study(settings: StudySettings, model=None) -> dict[str, Any]:
 
     # ---- intention and style recovery (no simulation)
     if "intention" in settings.stages and has_truth:
-        im = intention_measures(val, K, n_boot, seed)
+        im = intention_measures(val, K, n_boot, seed, labelled=cfg.intention_labels != "none")
         doc["intention_nmi"] = im["model"]
+        if "labelled" in im:
+            doc["intention_nmi_training_posterior"] = im["labelled"]
         doc["baseline_intention_nmi_kmeans"] = im["baseline"]
         doc["reference_intention_nmi_log_classifier"] = im["reference"]
         doc["intention_nmi"]["baseline"] = {k: im["baseline"][k] for k in ("value", "ci95", "n", "name")}
@@ -603,6 +605,8 @@ def table_markdown(doc: dict) -> str:
     b = doc.get("baseline_intention_nmi_kmeans")
     row("intention NMI (argmax q(z) vs true intention)", doc.get("intention_nmi"),
         f"k-means end points {_fmt(b)}" if b else "-", "intention_nmi")
+    row("... with the labels the model trained with (label where the lane graph reads one, else argmax q(z))",
+        doc.get("intention_nmi_training_posterior"))
     ref = doc.get("reference_intention_nmi_log_classifier")
     row("(reference) NMI of the lane-graph label of the log", ref)
     b = doc.get("baseline_style_spearman_mean_speed")

@@ -37,7 +37,8 @@ HASH_OPTIONAL_FIELDS = frozenset({"estep_goal_weight", "goal_means", "sample_gap
                                   "sample_road_guard_pivot", "style_free_bits_in_finetune", "sample_gap_heading",
                                   "sample_centre_line_guard", "speed_limit_features", "finetune_style",
                                   "sample_lane_keep", "sample_lane_keep_dead_zone", "intention_labels",
-                                  "estep_likelihood_weight", "sample_red_light_brake"})
+                                  "estep_likelihood_weight", "sample_red_light_brake",
+                                  "goal_end_speed"})
 GOAL_MEANS = ("free", "anchored")  # NivaConfig.goal_means (niva.model.goals.goal_components)
 INTENTION_LABELS = ("none", "lane_graph")  # NivaConfig.intention_labels
 
@@ -189,6 +190,9 @@ class NivaConfig:
     # "free", each intention's mean its own head output; "anchored", a learned anchor per intention plus one context
     # offset shared by all, so a code is the same displacement in every scene.
     goal_means: str = "free"
+    # [choice beyond the paper] with the goal lever, the goal also holds the agent's speed at its last step
+    # (niva.model.goals.goal_target), so "stop" is told from "goes on" by how it ends, not only where.
+    goal_end_speed: bool = False
     open_loop_nll_weight: float = 0.0  # [choice] extra weight on the open-loop prior NLL (spec: 0).
     batch_size: int = 12  # scenarios per optimiser step, over all processes (paper: 12 on 4 GPUs).
     lr: float = 2e-4

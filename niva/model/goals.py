@@ -10,7 +10,10 @@ components are the intentions. The E-step then sorts agents by destination, and 
 ``z``, learns to drive to it.
 
 - :func:`goal_target`: the goal of every agent: its pose at the window's last step in the frame of its pose at
-  the summary step, scaled by :data:`GOAL_SCALE` (along, across, heading change), with its validity.
+  the summary step, scaled by :data:`GOAL_SCALE` (along, across, heading change), with ``end_speed``
+  (``NivaConfig.goal_end_speed``) also its speed over the last step (/ :data:`END_SPEED_SCALE`), with its
+  validity. Why the speed: "stop" is defined by how an agent ends, not where; without it the tight "stop"
+  component also takes slow straight drivers that end near where a stopped agent would.
 - :func:`goal_components`: the head's output as per-intention means and log-variances, in one of two forms
   (``NivaConfig.goal_means``): ``free``, every intention's mean its own output of the head (``m_k = f_k(h)``), or
   ``anchored``, a learned anchor per intention plus one context offset shared by all (``m_k = a_k + f(h)``). Why the
@@ -31,16 +34,25 @@ import torch
 from niva.model.actions import wrap_angle
 from niva.model.config import GOAL_MEANS
 
-GOAL_DIM = 3  # (along, across, heading change)
+GOAL_DIM = 3  # (along, across, heading change); + 1 with the end speed (goal_dim)
 GOAL_SCALE = (20.0, 5.0, 0.5)  # m, m, rad: what one unit of the goal space is
+END_SPEED_SCALE = 10.0  # m/s: one unit of the end-speed dimension
+
+
+def goal_dim(end_speed: bool = False) -> int:
+    """How many numbers one goal has: :data:`GOAL_DIM`, plus one for the end speed."""
+    return GOAL_DIM + int(end_speed)
 GOAL_LOG_VAR = (-8.0, 4.0)  # clamp of the goal components' log-variances (scaled units)
 
 
 def goal_target(pose: torch.Tensor, valid: torch.Tensor, index: torch.Tensor,
-                current_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(goal [B,N,3], ok [B,N])``: each agent's pose at the last step ``T - 1`` relative to its pose at ``index``
-    [B,N] (rotated into that heading), divided by :data:`GOAL_SCALE`. ``ok``: valid at both steps, with the last
-    step after the scene's ``current_index`` [B] (a goal is a future: a scene without one has none)."""
+                current_index: torch.Tensor, end_speed: bool = False,
+                dt: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(goal [B,N,D], ok [B,N])``: each agent's pose at the last step ``T - 1`` relative to its pose at ``index``
+    [B,N] (rotated into that heading), divided by :data:`GOAL_SCALE`; with ``end_speed`` (D = 4) also the speed of
+    its last step (``T - 2`` -> ``T - 1`` over ``dt`` s) / :data:`END_SPEED_SCALE`. ``ok``: valid at both steps
+    (and at ``T - 2`` with ``end_speed``), with the last step after the scene's ``current_index`` [B] (a goal is a
+    future: a scene without one has none)."""
     B, N, T, _ = pose.shape
     start = pose.gather(2, index[..., None, None].expand(B, N, 1, pose.shape[-1]))[:, :, 0]
     end = pose[:, :, -1]
@@ -49,43 +61,48 @@ def goal_target(pose: torch.Tensor, valid: torch.Tensor, index: torch.Tensor,
     goal = torch.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(end[..., 3] - start[..., 3])], dim=-1)
     goal = goal / goal.new_tensor(GOAL_SCALE)
     ok = valid[:, :, -1] & valid.gather(2, index[..., None])[..., 0] & (current_index < T - 1)[:, None]
+    if end_speed:
+        step = (pose[:, :, -1, :2] - pose[:, :, -2, :2]).norm(dim=-1)
+        goal = torch.cat([goal, (step / (dt * END_SPEED_SCALE))[..., None]], dim=-1)
+        ok = ok & valid[:, :, -2]
     return torch.where(ok[..., None], goal, torch.zeros_like(goal)), ok
 
 
-def goal_head_outputs(num_intentions: int, means: str) -> int:
-    """How many numbers the goal head emits per agent: ``free``, K means and K log-variances; ``anchored``, one
-    shared offset and K log-variances (the K anchors are parameters of the model)."""
+def goal_head_outputs(num_intentions: int, means: str, dim: int = GOAL_DIM) -> int:
+    """How many numbers the goal head emits per agent for goals of ``dim`` numbers: ``free``, K means and K
+    log-variances; ``anchored``, one shared offset and K log-variances (the K anchors are parameters)."""
     if means not in GOAL_MEANS:
         raise ValueError(f"goal_means must be one of {GOAL_MEANS}, got {means!r}")
-    return num_intentions * 2 * GOAL_DIM if means == "free" else (1 + num_intentions) * GOAL_DIM
+    return num_intentions * 2 * dim if means == "free" else (1 + num_intentions) * dim
 
 
-def goal_components(head_out: torch.Tensor, anchors: torch.Tensor | None = None
+def goal_components(head_out: torch.Tensor, anchors: torch.Tensor | None = None, dim: int = GOAL_DIM
                     ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(mean, log_var)`` [B,N,K,GOAL_DIM] of the head's output [B,N,n] (:func:`goal_head_outputs`). Without
-    ``anchors``, the free form: per intention the mean then the log-variance. With ``anchors`` [K,GOAL_DIM], the
-    anchored form: the first GOAL_DIM numbers are the offset every intention shares (``m_k = a_k + offset``), the
+    """``(mean, log_var)`` [B,N,K,dim] of the head's output [B,N,n] (:func:`goal_head_outputs`). Without
+    ``anchors``, the free form: per intention the mean then the log-variance. With ``anchors`` [K,dim], the
+    anchored form: the first dim numbers are the offset every intention shares (``m_k = a_k + offset``), the
     rest the K log-variances. Log-variances are clamped to :data:`GOAL_LOG_VAR`."""
     out = head_out.float()
     B, N = out.shape[:2]
     if anchors is None:
-        mean, log_var = out.reshape(B, N, -1, 2, GOAL_DIM).unbind(dim=3)
+        mean, log_var = out.reshape(B, N, -1, 2, dim).unbind(dim=3)
     else:
-        offset, rest = out[..., :GOAL_DIM], out[..., GOAL_DIM:]
+        dim = anchors.shape[-1]
+        offset, rest = out[..., :dim], out[..., dim:]
         mean = offset[:, :, None] + anchors.float()
-        log_var = rest.reshape(B, N, -1, GOAL_DIM)
+        log_var = rest.reshape(B, N, -1, dim)
     return mean, log_var.clamp(*GOAL_LOG_VAR)
 
 
 def goal_log_likelihood(goal: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
-    """``log N(goal; m_k, diag exp(lv_k))`` [B,N,K] of ``goal`` [B,N,GOAL_DIM] under the components
-    [B,N,K,GOAL_DIM] of :func:`goal_components`."""
+    """``log N(goal; m_k, diag exp(lv_k))`` [B,N,K] of ``goal`` [B,N,D] under the components [B,N,K,D] of
+    :func:`goal_components`."""
     err = goal.float()[:, :, None] - mean
     return -0.5 * ((err * err) * (-log_var).exp() + log_var + math.log(2 * math.pi)).sum(-1)
 
 
 def kmeans_anchors(goals: torch.Tensor, k: int, iters: int = 10) -> torch.Tensor:
-    """``[k, GOAL_DIM]`` means of ``goals`` [n, GOAL_DIM] (n >= 1): farthest-point seeding from the point nearest
+    """``[k, D]`` means of ``goals`` [n, D] (n >= 1): farthest-point seeding from the point nearest
     the overall mean, then ``iters`` Lloyd steps (an empty cluster keeps its seed). Deterministic. Fewer distinct
     goals than ``k`` repeat the last seed."""
     goals = goals.float()

@@ -79,8 +79,8 @@ from niva.model.actions import (
 from niva.model.config import NivaConfig
 from niva.model.emission import LinearGaussianEmission, kl_categorical, kl_diag_gaussian_std_normal
 from niva.model.goals import (
-    GOAL_DIM,
     goal_components,
+    goal_dim,
     goal_head_outputs,
     goal_log_likelihood,
     goal_target,
@@ -484,12 +484,14 @@ class Niva(nn.Module):
         # the goal lever (niva.model.goals): built last, on a forked random stream, and initialised last, so every
         # other parameter draws exactly as without it
         self.goal_head = None
-        self.goal_anchor = None  # [K, GOAL_DIM]: the anchored form's per-intention displacement (goal_means)
+        self.goal_anchor = None  # [K, goal_dim]: the anchored form's per-intention displacement (goal_means)
+        self.goal_dim = goal_dim(cfg.goal_end_speed)  # numbers per goal (niva.model.goals.goal_target)
         if cfg.estep_goal_weight > 0:
             with torch.random.fork_rng(devices=[]):
-                self.goal_head = MapQueryHead(cfg, goal_head_outputs(cfg.num_intentions, cfg.goal_means))
+                self.goal_head = MapQueryHead(cfg, goal_head_outputs(cfg.num_intentions, cfg.goal_means,
+                                                                     self.goal_dim))
             if cfg.goal_means == "anchored":
-                self.goal_anchor = nn.Parameter(torch.zeros(cfg.num_intentions, GOAL_DIM))
+                self.goal_anchor = nn.Parameter(torch.zeros(cfg.num_intentions, self.goal_dim))
             self.register_buffer("goal_anchored", torch.zeros((), dtype=torch.bool))  # saved: a resume keeps it
         self.initialize_weights()
 
@@ -541,16 +543,17 @@ class Niva(nn.Module):
                 fc2.weight[k] = fc2.weight[src]
                 fc2.bias[k] = fc2.bias[src]
             if self.goal_head is not None:  # the copy's goal starts a little off the source's, so they split
-                fc2, nudge = self.goal_head.mlp.fc2, 0.1 * torch.randn(GOAL_DIM, generator=generator).to(w)
+                gd = self.goal_dim
+                fc2, nudge = self.goal_head.mlp.fc2, 0.1 * torch.randn(gd, generator=generator).to(w)
                 # an intention's output rows: free, its mean and log-variance; anchored, its log-variance (after
                 # the shared offset)
-                first, width = (0, 2 * GOAL_DIM) if self.goal_anchor is None else (GOAL_DIM, GOAL_DIM)
+                first, width = (0, 2 * gd) if self.goal_anchor is None else (gd, gd)
                 rows = slice(first + k * width, first + (k + 1) * width)
                 src_rows = slice(first + src * width, first + (src + 1) * width)
                 fc2.weight[rows] = fc2.weight[src_rows]
                 fc2.bias[rows] = fc2.bias[src_rows]
                 if self.goal_anchor is None:
-                    fc2.bias[rows.start : rows.start + GOAL_DIM] += nudge
+                    fc2.bias[rows.start : rows.start + gd] += nudge
                 else:
                     self.goal_anchor[k] = self.goal_anchor[src] + nudge
         return dead
@@ -566,16 +569,16 @@ class Niva(nn.Module):
             return 0
         goals = []
         for batch in batches:
-            goal, ok = goal_target(batch.pose, batch.valid, self._prior_index(batch), batch.current_index)
+            goal, ok = self._goal_target(batch, batch.pose, batch.valid)
             goals.append(goal[ok & batch.agent_mask])
-        found = torch.cat(goals) if goals else torch.zeros(0, GOAL_DIM)
+        found = torch.cat(goals) if goals else torch.zeros(0, self.goal_dim)
         if len(found) == 0:
             return 0
         anchors = kmeans_anchors(found, self.cfg.num_intentions)
         if self.goal_anchor is not None:  # anchored: the anchors themselves (the shared offset starts at ~0)
             self.goal_anchor.copy_(anchors)
         else:  # free: the output biases of the means
-            bias = self.goal_head.mlp.fc2.bias.view(self.cfg.num_intentions, 2, GOAL_DIM)
+            bias = self.goal_head.mlp.fc2.bias.view(self.cfg.num_intentions, 2, self.goal_dim)
             bias[:, 0] = anchors.to(bias)
         self.goal_anchored.fill_(True)
         return len(found)
@@ -1113,10 +1116,15 @@ class Niva(nn.Module):
             raise ValueError("goal_log_likelihood needs a model with a goal head (estep_goal_weight > 0)")
         pose = batch.pose if goal_pose is None else goal_pose
         valid = batch.valid if goal_valid is None else goal_valid
-        goal, ok = goal_target(pose, valid, self._prior_index(batch), batch.current_index)
+        goal, ok = self._goal_target(batch, pose, valid)
         ok = ok & batch.agent_mask
         out = self.goal_head(*(query or self.map_query(batch, ctx, tokens)))
-        return goal_log_likelihood(goal, *goal_components(out, self.goal_anchor)), ok
+        return goal_log_likelihood(goal, *goal_components(out, self.goal_anchor, self.goal_dim)), ok
+
+    def _goal_target(self, batch: NivaBatch, pose: torch.Tensor, valid: torch.Tensor):
+        """``goals.goal_target`` of ``pose`` / ``valid`` from each agent's summary step, in this config's form."""
+        return goal_target(pose, valid, self._prior_index(batch), batch.current_index,
+                           end_speed=self.cfg.goal_end_speed, dt=self.cfg.dt)
 
     def observations(self, actions, action_valid, agent_type, prev_actions=None, prev_valid=None):
         """Normalised observation-space actions [B,N,T,4] and validity: the displacement actions as they are, or

@@ -97,7 +97,16 @@ def fit_controls(train: AgentTable, num_intentions: int, ridge: float = 1e-2) ->
 # ================================================================================================ intentions
 
 
-def intention_measures(val: AgentTable, num_intentions: int, n_resamples: int = 1000, seed: int = 0) -> dict:
+def labelled_codes(val: AgentTable) -> np.ndarray:
+    """Each agent's code under the posterior a model trained with weak intention labels uses
+    (``Niva.labelled_posterior``): the index of its logged future's lane-graph label in ``MANOEUVRES`` where it has
+    one, else ``argmax q(z)`` (the E-step)."""
+    index = {m: k for k, m in enumerate(MANOEUVRES)}
+    return np.array([index.get(str(lab), int(k)) for lab, k in zip(val.log_label, val.intention)], np.int64)
+
+
+def intention_measures(val: AgentTable, num_intentions: int, n_resamples: int = 1000, seed: int = 0,
+                       labelled: bool = False) -> dict:
     """NMI of ``argmax q(z)`` (E-step on the logged trajectory) against the true intention, over the validation
     agents with a known one; the baseline: NMI of a k-means clustering (K = ``num_intentions`` of the model,
     seeded, 10 restarts) of the logged future end points in each agent's frame at the current step (fitted on
@@ -126,7 +135,11 @@ def intention_measures(val: AgentTable, num_intentions: int, n_resamples: int = 
     base["name"] = f"k-means (K={num_intentions}, seed {seed}) of the logged future end points, agent frame"
     ref = _by_type(nmi_of(sub.log_label), types)
     ref["name"] = "lane-graph label of the logged future (not a model)"
-    return {"model": model, "baseline": base, "reference": ref}
+    out = {"model": model, "baseline": base, "reference": ref}
+    if labelled:  # the training posterior: labels where the lane graph reads one, the E-step elsewhere
+        out["labelled"] = _by_type(nmi_of(labelled_codes(sub)), types)
+        out["labelled"]["name"] = "the training posterior: lane-graph label where it reads one, else argmax q(z)"
+    return out
 
 
 # ================================================================================================ style

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from niva.data.features import collate, scene_features
+from niva.data.features import attach_intention_labels, collate, scene_features
 from niva.devices import resolve_device
 from niva.model.checkpoint import load_checkpoint
 from niva.model.config import ConfigError
@@ -109,6 +109,8 @@ class NivaPolicy(Policy):
         n_sim = max(int(batch.agent_mask[b].sum()) for b in range(batch.batch_size))
         feat_cfg = cfg.replace(max_agents=max(cfg.max_agents, n_sim))  # every sim agent is simulated, whatever the cap
         scenes = [scene_features(arr, feat_cfg) for arr in batch.scenarios]
+        if self.uses_logged_future and cfg.intention_labels != "none":  # infer as the model trained: with labels
+            scenes = [attach_intention_labels(scene, arr) for scene, arr in zip(scenes, batch.scenarios)]
         nb = collate(scenes).to(self.device)
         # model row of each harness sim agent (SimBatch agent order = track order of the sim agents)
         index = np.zeros(batch.agent_track_index.shape, np.int64)
@@ -209,8 +211,9 @@ class NivaPolicy(Policy):
 
 
 class NivaOracleLatentsPolicy(NivaPolicy):
-    """NIVA with every agent's intention and style inferred from its LOGGED future (the E-step's ``argmax q(z)``
-    and ``E q(b)``, ``niva.sim.control.infer_factors``), the dynamics sampled as usual: a diagnostic bound on what
+    """NIVA with every agent's intention and style inferred from its LOGGED future (the E-step's ``argmax q(z)``,
+    for a model trained with weak intention labels the posterior it trained with, labels included, and ``E q(b)``;
+    ``niva.sim.control.infer_factors``), the dynamics sampled as usual: a diagnostic bound on what
     a perfect intention/style prior would give (README "Levers"). It reads the log, so it is an oracle (not
     closed-loop compliant, never a submission) and not among eval-val's default policies."""
 

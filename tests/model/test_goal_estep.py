@@ -13,9 +13,11 @@ from model_fixtures import batch_of, scenes, tiny_config
 
 from niva.model.config import ConfigError, NivaConfig
 from niva.model.goals import (
+    END_SPEED_SCALE,
     GOAL_DIM,
     GOAL_SCALE,
     goal_components,
+    goal_dim,
     goal_head_outputs,
     goal_log_likelihood,
     goal_target,
@@ -237,8 +239,63 @@ def test_off_the_paper_model_draws_and_hashes_as_before():
                   "sample_centre_line_guard", "speed_limit_features",
                   "style_free_bits_in_finetune", "finetune_style",
                   "sample_lane_keep_dead_zone", "intention_labels",
-                  "estep_likelihood_weight")  # at their defaults in the profile
+                  "estep_likelihood_weight", "goal_end_speed")  # at their defaults in the profile
     assert cfg.hashed_fields() == {k: v for k, v in cfg.to_dict().items() if k not in at_default}
     on = dataclasses.replace(cfg, estep_goal_weight=2.0)
     assert on.hashed_fields()["estep_goal_weight"] == 2.0
     assert config_fingerprint(on) != config_fingerprint(cfg)
+
+
+def test_the_end_speed_is_the_last_step_over_dt_and_needs_that_step():
+    """``goal_end_speed``: a fourth goal number, the speed of the last step (/ END_SPEED_SCALE), valid only where
+    the step before the last is; the first three are the plain goal's."""
+    pose = _poses((5.0, 32.0), math.pi / 2 + 0.5)
+    pose[0, 0, -2] = torch.tensor([5.0, 31.2, 0.0, math.pi / 2 + 0.5])  # 0.8 m in the last 0.1 s: 8 m/s
+    valid = torch.ones(1, 1, 20, dtype=torch.bool)
+    plain, _ = goal_target(pose, valid, torch.tensor([[10]]), torch.tensor([10]))
+    goal, ok = goal_target(pose, valid, torch.tensor([[10]]), torch.tensor([10]), end_speed=True, dt=0.1)
+    assert goal.shape[-1] == goal_dim(True) == GOAL_DIM + 1 and bool(ok.all())
+    torch.testing.assert_close(goal[..., :GOAL_DIM], plain)
+    torch.testing.assert_close(goal[0, 0, -1] * END_SPEED_SCALE, torch.tensor(8.0), atol=1e-4, rtol=0)
+    valid[0, 0, -2] = False
+    _, ok = goal_target(pose, valid, torch.tensor([[10]]), torch.tensor([10]), end_speed=True)
+    assert not bool(ok.any())
+
+
+def test_the_end_speed_goal_tells_a_stop_from_a_slow_straight_drive():
+    """Two agents end at the same place, one standing, one still at 8 m/s: the plain goal cannot tell them
+    apart, the end-speed goal puts each in its own component."""
+    pose = torch.cat([_poses((1.0, 22.0), math.pi / 2)] * 2, dim=1)
+    pose[0, 0, -2] = pose[0, 0, -1]  # standing at the end
+    pose[0, 1, -2] = pose[0, 1, -1] - torch.tensor([0.0, 0.8, 0.0, 0.0])  # 8 m/s at the end
+    valid = torch.ones(1, 2, 20, dtype=torch.bool)
+    index, now = torch.tensor([[10, 10]]), torch.tensor([10])
+    plain, _ = goal_target(pose, valid, index, now)
+    goal, _ = goal_target(pose, valid, index, now, end_speed=True)
+    torch.testing.assert_close(plain[0, 0], plain[0, 1])
+    stop, go = goal[0, 0].clone(), goal[0, 1].clone()
+    mean = torch.stack([stop, go])[None, None].expand(1, 2, 2, 4)
+    ll = goal_log_likelihood(goal, mean, torch.full((1, 2, 2, 4), -4.0))
+    assert ll[0].argmax(-1).tolist() == [0, 1]
+
+
+def test_a_model_with_the_end_speed_goal_trains_anchors_and_restarts():
+    """The head emits 2 x 4 numbers per intention (free) or 4 + K x 4 (anchored); anchoring, the E-step, the loss
+    and a dead-code restart all run on the four-number goal, and the field hashes only when on."""
+    for means in ("free", "anchored"):
+        model = _goal_model(goal_end_speed=True, goal_means=means)
+        K = model.cfg.num_intentions
+        assert model.goal_head.mlp.fc2.out_features == goal_head_outputs(K, means, 4)
+        batch = batch_of(scenes(), model.cfg)
+        assert model.anchor_goals([batch]) > 0
+        ll, ok = model.goal_log_likelihood(batch)
+        assert ll.shape[-1] == K and bool(ok.any()) and bool(torch.isfinite(ll[ok]).all())
+        model.train()
+        loss, _ = model.loss(batch)
+        loss.backward()
+        assert math.isfinite(float(loss.detach()))
+        model.intention_usage.zero_()
+        model.intention_usage[0] = 100.0
+        assert model.reset_dead_intentions(torch.Generator().manual_seed(0))  # codes 1.. restart from code 0
+    off, on = tiny_config(estep_goal_weight=1.0), tiny_config(estep_goal_weight=1.0, goal_end_speed=True)
+    assert "goal_end_speed" not in off.hashed_fields() and config_fingerprint(off) != config_fingerprint(on)

@@ -346,3 +346,53 @@ def test_without_ground_truth_the_control_parts_still_run(tiny_split, tmp_path):
     assert doc["fit"]["sweep_direction"] == "direction_speed"
     assert doc["forced_intention_success"]["n"] > 0 and doc["style_monotonic_fraction"]["n"] > 0
     assert doc["targets"]["intention_nmi"]["met"] is None
+
+
+def test_a_labelled_model_replays_the_log_with_the_codes_it_trained_with():
+    """A model trained with weak intention labels infers a logged agent's code as it trained: the lane-graph
+    label's code where there is one (``infer_factors`` on a labelled batch; the oracle and the style sweep attach
+    the labels), the E-step elsewhere; unlabelled batches and label-free models keep the E-step alone."""
+    from niva.data.features import attach_intention_labels, collate, scene_features
+    from niva.data.lane_graph import manoeuvre_labels
+    from niva.sim.control import infer_factors
+    from niva.sim.control_study import feature_config
+    from niva.sim.niva_policy import NivaOracleLatentsPolicy
+
+    model = tiny_model(num_intentions=6, intention_prior="conditional", intention_labels="lane_graph")
+    arrays = scenarios(2)
+    scenes = [attach_intention_labels(scene_features(a, feature_config(model.cfg, a)), a) for a in arrays]
+    for scene, arr in zip(scenes, arrays):
+        assert np.array_equal(scene.intention_label, manoeuvre_labels(arr, scene.track_index))
+    batch = collate(scenes)
+    lab = batch.intention_label
+    assert bool((lab >= 0).any()) and bool((lab < 0).any())
+    estep = infer_factors(model, collate([scene_features(a, feature_config(model.cfg, a)) for a in arrays]))
+    q = infer_factors(model, batch)
+    seen = lab >= 0
+    assert torch.equal(q.intention[seen], lab[seen])
+    torch.testing.assert_close(q.intention_probs[~seen], estep.intention_probs[~seen])
+    draws, tracks, _ = _state_draws(NivaOracleLatentsPolicy(model=model), arrays, include_future=True)
+    for b in range(len(arrays)):
+        row = {int(t): j for j, t in enumerate(batch.track_index[b].tolist())}
+        for j, t in enumerate(tracks[b]):
+            if t >= 0:  # every rollout drives with the inferred code
+                assert (draws.intention[b, :, j] == q.intention[b, row[int(t)]]).all()
+    plain = tiny_model(num_intentions=6, intention_prior="conditional")
+    plain.load_state_dict(model.state_dict())
+    torch.testing.assert_close(infer_factors(plain, batch).intention_probs, estep.intention_probs)
+
+
+def test_the_training_posterior_nmi_reads_labels_where_the_lane_graph_has_them():
+    import dataclasses
+
+    from niva.sim.control_measures import intention_measures, labelled_codes
+
+    val = dataclasses.replace(
+        _agent_table(np.zeros(6), np.zeros((6, 10))),
+        log_label=np.array(["turn_left", "undecided", "straight", "other", "stop", "turn_right"]),
+        intention_probs=np.eye(6, dtype=np.float32)[[5, 4, 5, 3, 0, 5]],
+        true_intention=np.array(["turn_left", "stop", "straight", "lane_change_left", "stop", "turn_right"]))
+    assert labelled_codes(val).tolist() == [0, 4, 1, 3, 5, 2]
+    got = intention_measures(val, 6, n_resamples=20, labelled=True)
+    assert got["labelled"]["value"] == pytest.approx(nmi(labelled_codes(val), val.true_intention))
+    assert "labelled" not in intention_measures(val, 6, n_resamples=20)
