@@ -52,6 +52,41 @@ def test_total_turn_is_the_wrapped_heading_change_over_the_future():
     assert turn.tolist() == pytest.approx([math.pi / 2, 0.0])
 
 
+def test_along_rank_places_the_log_among_the_rollouts_end_positions():
+    ade_where = load_bench("ade_where")
+    log = _log_heading_north()  # 1 m per step northwards from the last history step
+    rollouts = [log.clone() for _ in range(4)]
+    for r, lag in enumerate((-3.0, -1.0, 2.0, 5.0)):  # end 3 m short, 1 m short, 2 m and 5 m beyond the log
+        rollouts[r][11:, 1] += lag * torch.linspace(0, 1, 80, dtype=torch.float64)
+    xyzh = torch.stack([log] + rollouts)[:, None]
+    valid = torch.ones(1, 91, dtype=torch.bool)
+    rank, offset, speed = ade_where.along_rank(xyzh, valid, 0)
+    assert rank == pytest.approx(0.5) and offset == pytest.approx(0.5)  # median of (-3, -1, 2, 5)
+    assert speed == pytest.approx(5.0)  # the log's speed over the last history step
+    slow = torch.stack([log] + [x - torch.tensor([0.0, 10.0, 0.0, 0.0], dtype=torch.float64) for x in rollouts])
+    slow[:, :11] = log[:11]
+    assert ade_where.along_rank(slow[:, None], valid, 0)[0] == 1.0  # the log beyond every rollout
+    valid[0, 60:] = False  # 49 valid future steps: still read at its last valid one
+    assert ade_where.along_rank(xyzh, valid, 0) is not None
+    valid[0, 40:] = False  # 29: too short
+    assert ade_where.along_rank(xyzh, valid, 0) is None
+
+
+def test_speed_at_reads_the_log_and_the_mean_rollout_speed_at_the_profile_steps():
+    ade_where = load_bench("ade_where")
+    log = _log_heading_north()  # 5 m/s
+    slow = log.clone()
+    slow[11:, 1] = log[10, 1] + 0.2 * torch.arange(1, 81, dtype=torch.float64)  # 2 m/s from "now" on
+    xyzh = torch.stack([log, slow, log])[:, None]  # rollouts at 2 and 5 m/s: mean 3.5
+    valid = torch.ones(1, 91, dtype=torch.bool)
+    valid[0, 50] = False
+    prof = ade_where.speed_at(xyzh, valid, 0)
+    assert len(prof) == len(ade_where.PROFILE_STEPS)
+    assert prof[0] == pytest.approx((5.0, 3.5))
+    assert prof[2] is None  # step 50 (4 s) is not valid in the log
+    assert prof[-1] == pytest.approx((5.0, 3.5))
+
+
 def test_a_stalled_vehicle_is_put_down_to_the_stop_line_ahead_and_its_logged_light():
     from niva.data.scenario import TrafficSignals
 
