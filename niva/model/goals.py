@@ -37,12 +37,12 @@ from niva.model.config import GOAL_MEANS
 GOAL_DIM = 3  # (along, across, heading change); + 1 with the end speed (goal_dim)
 GOAL_SCALE = (20.0, 5.0, 0.5)  # m, m, rad: what one unit of the goal space is
 END_SPEED_SCALE = 10.0  # m/s: one unit of the end-speed dimension
+GOAL_LOG_VAR = (-8.0, 4.0)  # clamp of the goal components' log-variances (scaled units)
 
 
 def goal_dim(end_speed: bool = False) -> int:
     """How many numbers one goal has: :data:`GOAL_DIM`, plus one for the end speed."""
     return GOAL_DIM + int(end_speed)
-GOAL_LOG_VAR = (-8.0, 4.0)  # clamp of the goal components' log-variances (scaled units)
 
 
 def goal_target(pose: torch.Tensor, valid: torch.Tensor, index: torch.Tensor,
