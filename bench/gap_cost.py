@@ -61,7 +61,6 @@ def account(stats: dict, rule: str, before: torch.Tensor, after: torch.Tensor, v
 def instrumented(stats: dict):
     """``ClosedLoopSampler._keep_gap`` and ``_stop_at_red`` wrapped to :func:`account` every call (restored on
     exit)."""
-    from niva.data.features import nearest_leader
     from niva.data.scenario import AgentType
     from niva.sim.sampler import ClosedLoopSampler
 
@@ -72,11 +71,7 @@ def instrumented(stats: dict):
 
     def gap_spy(self, state, action):
         out = keep_gap(self, state, action)
-        opt = self.options
-        max_heading = None if opt.gap_heading >= 180.0 else math.radians(opt.gap_heading)
-        has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size,
-                                     max_heading=max_heading)
-        has, gap, j = has[:, 0], gap[:, 0], j[:, 0]
+        has, gap, j = self._leaders(state)  # the rule's own leaders
         h = state.last_pose[..., 3]
         rel = torch.remainder(h.gather(1, j) - h + math.pi, 2 * math.pi) - math.pi
         dt = self.model.cfg.dt

@@ -624,11 +624,10 @@ class FeatureDataset(torch.utils.data.Dataset):
         arr = self.scenarios[self.indices[i]]
         try:
             scene = scene_features(arr, self.cfg)
-            if self.labels:
-                if i not in self._label_cache:
-                    attach_intention_labels(scene, arr)
-                    self._label_cache[i] = scene.intention_label
+            if self.labels and i in self._label_cache:
                 scene.intention_label = self._label_cache[i]
+            elif self.labels:
+                self._label_cache[i] = attach_intention_labels(scene, arr).intention_label
             return scene
         except Exception as exc:  # name the scenario in the error
             raise RuntimeError(f"features of scenario {getattr(arr, 'scenario_id', '?')!r} "

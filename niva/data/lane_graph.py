@@ -344,6 +344,11 @@ def labelled_tracks(arr: ScenarioArrays, min_future_steps: int = MIN_LABEL_STEPS
     return np.flatnonzero(ok)
 
 
+def manoeuvre_code(label: str) -> int:
+    """A classifier label's intention code: its index in :data:`MANOEUVRES`, -1 for ``undecided`` / ``other``."""
+    return MANOEUVRES.index(label) if label in MANOEUVRES else -1
+
+
 def manoeuvre_labels(arr: ScenarioArrays, tracks: np.ndarray, min_future_steps: int = MIN_LABEL_STEPS) -> np.ndarray:
     """int64 [len(tracks)]: for each track its logged future's manoeuvre as an index into :data:`MANOEUVRES`,
     or -1 (no label: not a vehicle or cyclist, too short a future, ``undecided`` or ``other``). The weak labels of
@@ -354,7 +359,6 @@ def manoeuvre_labels(arr: ScenarioArrays, tracks: np.ndarray, min_future_steps: 
     if not rows:
         return out
     graph = LaneGraph(arr.map)
-    index = {m: k for k, m in enumerate(MANOEUVRES)}
     for i in rows:
-        out[i] = index.get(logged_manoeuvre(arr, graph, int(tracks[i])), -1)
+        out[i] = manoeuvre_code(logged_manoeuvre(arr, graph, int(tracks[i])))
     return out

@@ -43,7 +43,7 @@ def guided_rollout(model, batch: NivaBatch, candidates: int, generator: torch.Ge
     was = model.training
     model.train(False)
     try:
-        z = model.labelled_posterior(batch, model.infer_intention(batch)).argmax(-1)
+        z = model.infer_intention(batch).argmax(-1)  # the label's code where the batch has one
         b, _ = model.infer_style(batch)
         if cfg.finetune_style == "prior":  # drive with a style drawn as sampling draws it
             b = torch.randn(b.shape, generator=generator, device=b.device, dtype=b.dtype)

@@ -22,8 +22,8 @@ D = ``cfg.d_model`` (also the latent width S), O = 4 (action dim), K intentions,
     model.predict(batch, z, b, n_map=, n_agent=)        # the same predictions for EVERY step, re-encoding the
                                                         # whole past (teacher forced); pred.mu[:, :, t] predicts t+1
     model.infer_style(batch) -> (mean [B,N,Sb], log_var [B,N,Sb])   # q(b) from the whole trajectory at t = T_h
-    model.infer_intention(batch) -> probs [B,N,K]                    # the E-step q(z) (open-loop marginal lik.,
-                                                                     # estep_intention: also the loss's)
+    model.infer_intention(batch) -> probs [B,N,K]                    # q(z) as the loss forms it (estep_intention,
+                                                                     # + a labelled batch's labels)
     model.intention_prior() -> log pi [K];  model.loss(batch) -> (loss, logs)   # training objective (section 6)
     model.intention_log_likelihood(batch) -> (ll [B,N,K], seen [B,N])  # the E-step's scores before prior / goal
     model.goal_log_likelihood(batch) -> (ll [B,N,K], has_goal [B,N])  # the goal lever (estep_goal_weight > 0)
@@ -1014,11 +1014,12 @@ class Niva(nn.Module):
 
     @torch.no_grad()
     def infer_intention(self, batch: NivaBatch) -> torch.Tensor:
-        """The E-step ``q(z)`` [B,N,K] of ``batch`` (dropout off)."""
+        """``q(z)`` [B,N,K] of ``batch`` as training forms it (dropout off): the E-step, with a labelled batch's
+        weak intention labels put in (``labelled_posterior``; a batch without labels gets the E-step alone)."""
         with self._eval_mode():
             tokens, actions, action_valid = self._batch_tokens(batch)
             target, target_valid = self._targets(actions, action_valid, batch.agent_type)
-            return self.estep_intention(batch, tokens, target, target_valid)
+            return self.labelled_posterior(batch, self.estep_intention(batch, tokens, target, target_valid))
 
     @torch.no_grad()
     def estep_intention(self, batch: NivaBatch, tokens: torch.Tensor, target: torch.Tensor,

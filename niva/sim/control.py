@@ -61,13 +61,13 @@ class InferredFactors:
 def infer_factors(model, batch: NivaBatch) -> InferredFactors:
     """Recognition ``q(b)`` and E-step ``q(z)`` from the observed trajectories in ``batch`` (history + future).
     A batch that carries weak intention labels (``NivaBatch.intention_label``, ``features.attach_intention_labels``)
-    gets the posterior the model trained with (``Niva.labelled_posterior``: a labelled agent's code is its
+    gets the posterior the model trained with (``Niva.infer_intention``: a labelled agent's code is its
     manoeuvre's); without labels, or for a model trained without them, the E-step alone."""
     was = model.training
     model.eval()
     try:
         mean, log_var = model.infer_style(batch)
-        probs = model.labelled_posterior(batch, model.infer_intention(batch))
+        probs = model.infer_intention(batch)
     finally:
         model.train(was)
     return InferredFactors(mean, log_var, probs)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from niva.data.lane_graph import MANOEUVRES, UNDECIDED
+from niva.data.lane_graph import MANOEUVRES, UNDECIDED, manoeuvre_code
 from niva.sim.control_stats import (
     contingency,
     estimate,
@@ -101,8 +101,8 @@ def labelled_codes(val: AgentTable) -> np.ndarray:
     """Each agent's code under the posterior a model trained with weak intention labels uses
     (``Niva.labelled_posterior``): the index of its logged future's lane-graph label in ``MANOEUVRES`` where it has
     one, else ``argmax q(z)`` (the E-step)."""
-    index = {m: k for k, m in enumerate(MANOEUVRES)}
-    return np.array([index.get(str(lab), int(k)) for lab, k in zip(val.log_label, val.intention)], np.int64)
+    codes = [manoeuvre_code(str(lab)) for lab in val.log_label]
+    return np.array([c if c >= 0 else int(k) for c, k in zip(codes, val.intention)], np.int64)
 
 
 def intention_measures(val: AgentTable, num_intentions: int, n_resamples: int = 1000, seed: int = 0,

@@ -556,13 +556,18 @@ class ClosedLoopSampler:
         """Cap kinematic agents' longitudinal steps so the bumper gap to their leader stays >= ``safety_gap`` (and,
         with ``gap_brake``, so that they can still stop there braking that hard). Leaders: within ``gap_heading``."""
         opt = self.options
-        max_heading = None if opt.gap_heading >= 180.0 else math.radians(opt.gap_heading)
-        has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size,
-                                     max_heading=max_heading)
-        has, gap, j = has[:, 0], gap[:, 0], j[:, 0]  # [BR, N]
+        has, gap, j = self._leaders(state)
         apply = has & self.model.kinematic_mask(state.batch.agent_type) & state.simulated
         return cap_to_gap(action, gap, state.last_dx.gather(1, j), apply, opt.safety_gap,
                           brake=opt.gap_brake, dt=self.model.cfg.dt)
+
+    def _leaders(self, state: SamplerState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(has, bumper gap, index)`` [BR, N] of each agent's leader for the safety gap: the nearest simulated
+        agent ahead in its corridor (``nearest_leader``) whose heading is within ``gap_heading``."""
+        deg = self.options.gap_heading
+        has, gap, j = nearest_leader(state.last_pose[:, :, None], state.simulated[:, :, None], state.batch.size,
+                                     max_heading=None if deg >= 180.0 else math.radians(deg))
+        return has[:, 0], gap[:, 0], j[:, 0]
 
     def _stop_at_red(self, state: SamplerState, action: torch.Tensor) -> torch.Tensor:
         """Cap kinematic agents' longitudinal steps so they stop before a red stop line ahead in their lane (the

@@ -636,8 +636,9 @@ def test_lane_graph_labels_set_the_posterior_of_labelled_agents_only():
     labels = torch.full((B, N), -1, dtype=torch.long)
     labels[0, 0], labels[1, 1] = 4, 2
     labelled = dataclasses.replace(batch, intention_label=labels)
-    q = model.infer_intention(labelled)
+    q = model.infer_intention(batch)  # the E-step alone: a batch without labels
     post = model.labelled_posterior(labelled, q)
+    torch.testing.assert_close(model.infer_intention(labelled), post)  # inference forms q(z) as training does
     assert post[0, 0].tolist() == [0, 0, 0, 0, 1, 0] and post[1, 1].tolist() == [0, 0, 1, 0, 0, 0]
     other = labels < 0
     torch.testing.assert_close(post[other], q[other])  # the E-step's for the unlabelled
@@ -646,7 +647,7 @@ def test_lane_graph_labels_set_the_posterior_of_labelled_agents_only():
     # the loss: KL(one-hot || p) = -log p(label) for a labelled agent, so the labels change kl_z and train the prior
     with torch.no_grad():
         model.intention_cond.mlp.fc2.weight.normal_(0.0, 1.0)  # break the uniform start
-    q = model.infer_intention(labelled)
+    q = model.infer_intention(batch)
     post = model.labelled_posterior(labelled, q)
     log_p = model.intention_log_prior(labelled)
     _, agents = model.intention_log_likelihood(labelled)
